@@ -1,0 +1,160 @@
+r"""The R2-Dreamer agent: one update step and acting (paper Algorithm 1, SPEC §4.5, §7.6).
+
+One update, in the official order (SPEC §7.6):
+
+    1. slow critic  θ' ← 0.02 θ + 0.98 θ'
+    2. world-model losses on the replay batch → posteriors (z_t, h_t), features f_t
+    3. imagine H = 15 steps from every sg(posterior); λ-returns; return scale S
+    4. actor, critic and replay-value losses
+    5. L = Σ_i scale_i · L_i, one backward pass through everything
+    6. AGC (0.3, per tensor), LaProp step with the warm-up learning rate
+    7. the fresh posteriors are returned for the replay write-back
+
+    L = 1.0 L_dyn + 0.1 L_rep + 0.05 L_R2 + 1.0 L_rew + 1.0 L_con + 1.0 L_π + 1.0 L_V + 0.3 L_repval
+
+Acting is the filtering step of the RSSM followed by a sample of π (training) or its mode
+(evaluation).
+
+Shapes: B × T replay batch, N = B·T, S × K latents, D deter, A actions, F features.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import torch
+import torch.nn as nn
+
+from behavior import ActorCritic
+from networks import count_parameters
+from optim import LaProp, clip_grad_agc_, warmup_lr
+from world_model import WorldModel
+
+# SPEC §4.5: the scale of every loss term; the names must equal those the losses return.
+LOSS_SCALES = {"dyn": 1.0, "rep": 0.1, "r2": 0.05, "reward": 1.0, "cont": 1.0,
+               "policy": 1.0, "value": 1.0, "repval": 0.3}
+
+
+class Agent(nn.Module):
+    r"""World model + actor-critic + one LaProp optimiser over all of their parameters.
+
+    Args:
+        obs_space: env observation space (image and/or state).
+        action_dim: A; discrete: one-hot actions.
+        model: keyword sizes for WorldModel (deter, hidden, stoch, classes, blocks, depth, units).
+        lr, eps, agc, warmup: optimiser settings (SPEC §7).
+        amp: run the update under bf16 autocast (fp32 weights and optimiser; no loss scaler is
+            needed because bf16 has fp32's exponent range — the official code uses fp16 with a
+            GradScaler instead).
+        loss_scales: overrides of ``LOSS_SCALES``.
+    """
+
+    def __init__(self, obs_space: dict, action_dim: int, discrete: bool = False, model: dict | None = None,
+                 lr: float = 4e-5, eps: float = 1e-20, agc: float = 0.3, warmup: int = 1000,
+                 horizon: int = 15, amp: bool = False, loss_scales: dict | None = None):
+        super().__init__()
+        model = dict(model or {})
+        self.world_model = WorldModel(obs_space, action_dim, **model)
+        self.behavior = ActorCritic(self.world_model.rssm.feat_size, action_dim, discrete,
+                                    units=model.get("units", 256), horizon=horizon)
+        self.action_dim, self.discrete = action_dim, discrete
+        self.lr, self.agc, self.warmup, self.amp = lr, agc, warmup, amp
+        self.scales = {**LOSS_SCALES, **(loss_scales or {})}
+        self.trained = [p for p in self.parameters() if p.requires_grad]  # slow critic excluded
+        self.optimizer = LaProp(self.trained, lr=warmup_lr(0, lr, warmup), eps=eps)
+        self.register_buffer("updates", torch.zeros((), dtype=torch.int64))
+        self.register_buffer("skipped", torch.zeros((), dtype=torch.int64))
+
+    def parameter_counts(self) -> dict:
+        """Trainable parameters per module (the slow critic is not trained, so not counted)."""
+        wm, ac = self.world_model, self.behavior
+        counts = {"encoder": wm.encoder, "rssm": wm.rssm, "projector": wm.projector,
+                  "reward": wm.reward, "cont": wm.cont, "actor": ac.actor, "critic": ac.critic}
+        counts = {name: count_parameters(module) for name, module in counts.items()}
+        counts["total"] = sum(counts.values())
+        return counts
+
+    def _autocast(self, device: torch.device):
+        if not self.amp:
+            return contextlib.nullcontext()
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+
+    # ---------------------------------------------------------------------------- update
+    def update(self, sample: dict, with_rank: bool = False):
+        r"""One gradient update on a replay sample of B slices of T + 1 steps.
+
+        Args:
+            sample: ``Replay.sample`` output; position 0 gives the context latent, positions
+                1 … T the data, and the action fed with o_t is the stored a_{t−1}.
+            with_rank: also compute the R2 effective-rank metric (for logging updates).
+        Returns:
+            metrics: dict of python floats.
+            stoch (B, T, S, K), deter (B, T, D): detached posteriors for ``Replay.write_latents``.
+        """
+        device = next(self.parameters()).device
+        batch = {name: value[:, 1:] for name, value in sample.items() if name not in ("time_index", "env_index")}
+        batch["prev_action"] = sample["action"][:, :-1]  # a_{t−1} goes with o_t
+        stoch0, deter0 = sample["stoch"][:, 0].float(), sample["deter"][:, 0].float()  # context latent
+
+        self.behavior.update_slow_critic()  # before the losses (SPEC §7.6)
+        with self._autocast(device):
+            wm_losses, wm_metrics, post = self.world_model.loss(batch, stoch0, deter0, with_rank)
+            # sg: imagination starts from the posteriors as constants (no gradient through them).
+            start_stoch = post["stoch"].detach().reshape(-1, *post["stoch"].shape[2:])  # (N, S, K)
+            start_deter = post["deter"].detach().reshape(-1, post["deter"].shape[-1])  # (N, D)
+            traj = self.behavior.imagine(self.world_model, start_stoch, start_deter)
+            scale = self.behavior.ret_norm.update(traj["ret"])
+            ac_losses, ac_metrics = self.behavior.loss(traj, scale, post["feat"], batch)
+        losses = {**wm_losses, **ac_losses}
+        assert losses.keys() == self.scales.keys(), f"loss names {sorted(losses)} != scale names {sorted(self.scales)}"
+        total = sum(self.scales[name] * value.float() for name, value in losses.items())
+
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norms = clip_grad_agc_(self.trained, self.agc)  # (P,) norms before clipping
+        finite = torch.isfinite(total) & torch.isfinite(grad_norms).all()
+        if bool(finite):
+            for group in self.optimizer.param_groups:
+                group["lr"] = warmup_lr(int(self.updates), self.lr, self.warmup)
+            self.optimizer.step()
+            self.updates += 1
+        else:  # a NaN/Inf loss or gradient never reaches the weights
+            self.skipped += 1
+        self.optimizer.zero_grad(set_to_none=True)
+
+        metrics = {f"loss/{name}": value for name, value in losses.items()}
+        metrics.update({f"wm/{k}": v for k, v in wm_metrics.items()})
+        metrics.update({f"ac/{k}": v for k, v in ac_metrics.items()})
+        metrics.update({"loss/total": total, "opt/grad_norm": grad_norms.square().sum().sqrt(),
+                        "opt/lr": torch.tensor(self.optimizer.param_groups[0]["lr"])})
+        metrics = {name: float(value.detach()) for name, value in metrics.items()}
+        metrics["opt/finite"] = float(bool(finite))
+        return metrics, post["stoch"].detach(), post["deter"].detach()
+
+    # ---------------------------------------------------------------------------- acting
+    def initial_state(self, num_envs: int, device=None):
+        """Zero (stoch, deter, prev_action) for ``num_envs`` environments."""
+        device = device or next(self.parameters()).device
+        stoch, deter = self.world_model.rssm.initial(num_envs, device)
+        return stoch, deter, torch.zeros(num_envs, self.action_dim, device=device)
+
+    @torch.no_grad()
+    def act(self, obs: dict, state, explore: bool = True):
+        r"""Filter the new observation and pick an action (SPEC §9 step 2).
+
+        Args:
+            obs: env observations with a leading num_envs dimension (tensors on the device).
+            state: (stoch (N, S, K), deter (N, D), prev_action (N, A)) from the last call.
+            explore: sample from π (training) or take its mode (evaluation).
+        Returns:
+            action (N, A) and the new state; the state's stoch and deter are the posterior
+            that the replay stores with this observation.
+        """
+        stoch, deter, prev_action = state
+        embed = self.world_model.encoder(obs)  # (N, E)
+        stoch, deter, _ = self.world_model.rssm.obs_step(stoch, deter, prev_action, embed, obs["is_first"])
+        policy = self.behavior.policy(self.world_model.rssm.feature(stoch, deter))
+        action = policy.sample() if explore else policy.mode()
+        return action, (stoch, deter, action)
+

@@ -1,0 +1,127 @@
+r"""The R2-Dreamer world model and its loss (paper §3, SPEC §4).
+
+    e_t = f_o(o_t)                       encoder (CNN for images, symlog-MLP for states)
+    h_t, z_t, ẑ_t                        RSSM posterior and prior (rssm.py)
+    r̂_t ~ p_r(r_t | f_t)                 two-hot reward head over 255 symexp bins
+    ĉ_t ~ p_c(c_t | f_t)                 Bernoulli continue head, c_t = 1 − is_terminal_t
+    z^P_t = P f_t                        bias-free projector to the embedding space
+
+    L_wm = 1.0·L_dyn + 0.1·L_rep + 0.05·L_R2 + 1.0·L_rew + 1.0·L_con      (scales in agent.py)
+
+There is no image decoder: L_R2 (r2_loss.py) between P f_t and sg(e_t) takes the place of
+DreamerV3's reconstruction term. Every term is a plain mean over all B·T steps, without
+masking at episode starts (SPEC §4.5).
+
+Shapes: B batch, T time, N = B·T, E embedding, F feature, S × K latents, A actions.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from distributions import TwoHot, symexp_bins
+from networks import ConvEncoder, MLP, MLPEncoder, Projector
+from r2_loss import redundancy_reduction_loss
+from rssm import RSSM, kl_loss
+
+
+class Encoder(nn.Module):
+    r"""e_t = f_o(o_t): the CNN embedding of ``image``, the MLP embedding of ``state``, or both
+    concatenated (SPEC §2). Shapes: dict of (B, T, ...) → (B, T, E)."""
+
+    def __init__(self, obs_space: dict, depth: int, units: int):
+        super().__init__()
+        self.cnn = self.mlp = None
+        self.out_features = 0
+        if "image" in obs_space:
+            shape = obs_space["image"][0]
+            assert shape[0] == shape[1] and shape[0] % 16 == 0, f"square image with a side divisible by 16 expected, got {shape}"
+            self.cnn = ConvEncoder(depth, image_size=shape[0])
+            self.out_features += self.cnn.out_features
+        if "state" in obs_space:
+            self.mlp = MLPEncoder(obs_space["state"][0][0], units)
+            self.out_features += self.mlp.out_features
+        assert self.out_features > 0, "the observation has neither 'image' nor 'state'"
+
+    def forward(self, obs: dict) -> torch.Tensor:
+        parts = []
+        if self.cnn is not None:
+            parts.append(self.cnn(obs["image"]))
+        if self.mlp is not None:
+            parts.append(self.mlp(obs["state"].float()))
+        return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
+
+
+class WorldModel(nn.Module):
+    r"""Encoder, RSSM, reward and continue heads and the R2 projector (paper §2–3).
+
+    Args:
+        obs_space: {"image": ((H, W, 3), uint8)} and/or {"state": ((n,), float32)}.
+        action_dim: A.
+        deter, hidden, stoch, classes, blocks: RSSM sizes (rssm.RSSM).
+        depth: CNN depth (16 at 12M); units: U, width of the heads and the MLP encoder.
+        unimix: latent uniform mixture; free_nats: KL free bits; r2_lambda: λ of L_R2.
+    """
+
+    def __init__(self, obs_space: dict, action_dim: int, deter: int = 2048, hidden: int = 256,
+                 stoch: int = 32, classes: int = 16, blocks: int = 8, depth: int = 16,
+                 units: int = 256, unimix: float = 0.01, free_nats: float = 1.0,
+                 r2_lambda: float = 5e-4, bins: int = 255):
+        super().__init__()
+        self.free_nats, self.r2_lambda = free_nats, r2_lambda
+        self.encoder = Encoder(obs_space, depth, units)
+        embed = self.encoder.out_features
+        self.rssm = RSSM(embed, action_dim, deter, hidden, stoch, classes, blocks, unimix)
+        feat = self.rssm.feat_size
+        self.reward = MLP(feat, units, 1, bins, outscale=0.0)  # starts predicting exactly 0
+        self.cont = MLP(feat, units, 1, 1, outscale=1.0)
+        self.projector = Projector(feat, embed)
+        self.register_buffer("bins", symexp_bins(bins), persistent=False)
+
+    def reward_dist(self, feat: torch.Tensor) -> TwoHot:
+        """p_r(r | f): (..., F) → TwoHot over (..., 255)."""
+        return TwoHot(self.reward(feat), self.bins)
+
+    def cont_prob(self, feat: torch.Tensor) -> torch.Tensor:
+        """p_c(c = 1 | f), the soft continue probability: (..., F) → (...)."""
+        return torch.sigmoid(self.cont(feat).squeeze(-1).float())
+
+    def loss(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor, with_rank: bool = False):
+        r"""World-model losses on one replay batch (SPEC §4; scales are applied by the caller).
+
+            L_dyn, L_rep = kl_loss(q, p)                                   (free bits 1 nat)
+            L_R2  = redundancy_reduction_loss(P f, sg(e))   over all N = B·T samples
+            L_rew = −log p_r(r_t | f_t)      (two-hot in raw space)
+            L_con = −log p_c(1 − is_terminal_t | f_t)
+
+        Args:
+            batch: image/state (B, T, ...), prev_action (B, T, A) = a_{t−1}, reward (B, T),
+                is_first (B, T), is_terminal (B, T).
+            stoch, deter: (B, S, K), (B, D) context latent before step 0.
+        Returns:
+            losses: dict name → scalar (unscaled means).
+            metrics: dict name → scalar tensor (detached).
+            post: dict stoch (B, T, S, K), deter (B, T, D), feat (B, T, F) — *not* detached:
+                the replay value loss backpropagates through ``feat`` (SPEC §5.10).
+        """
+        embed = self.encoder(batch)  # (B, T, E)
+        post = self.rssm.observe(embed, batch["prev_action"], batch["is_first"], stoch, deter)
+        feat = self.rssm.feature(post["stoch"], post["deter"])  # (B, T, F)
+        dyn, rep = kl_loss(post["post_logits"], post["prior_logits"], self.free_nats)  # (B, T)
+        flat_feat = feat.reshape(-1, feat.shape[-1])  # (N, F)
+        r2, r2_metrics = redundancy_reduction_loss(
+            self.projector(flat_feat), embed.reshape(-1, embed.shape[-1]), self.r2_lambda, with_rank)
+        reward_nll = -self.reward_dist(feat).log_prob(batch["reward"].float())  # (B, T)
+        cont_target = 1.0 - batch["is_terminal"].float()
+        cont_nll = F.binary_cross_entropy_with_logits(
+            self.cont(feat).squeeze(-1).float(), cont_target, reduction="none")  # (B, T)
+        losses = {"dyn": dyn.mean(), "rep": rep.mean(), "r2": r2,
+                  "reward": reward_nll.mean(), "cont": cont_nll.mean()}
+        with torch.no_grad():
+            post_ent = self.rssm.dist(post["post_logits"]).entropy().sum(-1).mean()
+            prior_ent = self.rssm.dist(post["prior_logits"]).entropy().sum(-1).mean()
+        metrics = {f"r2/{k}": v for k, v in r2_metrics.items()}
+        metrics.update({"post_entropy": post_ent, "prior_entropy": prior_ent})
+        return losses, metrics, {"stoch": post["stoch"], "deter": post["deter"], "feat": feat}
