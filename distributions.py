@@ -73,7 +73,9 @@ def twohot(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     frac_above = frac_above.clamp(0.0, 1.0)
     weights = F.one_hot(below, num).to(x.dtype) * (1.0 - frac_above).unsqueeze(-1)
     weights = weights + F.one_hot(above, num).to(x.dtype) * frac_above.unsqueeze(-1)
-    return weights
+    # A NaN target stays NaN (searchsorted would put it on the top bin and hide it from the
+    # agent's non-finite-loss guard).
+    return weights.masked_fill(torch.isnan(x).unsqueeze(-1), float("nan"))
 
 
 class TwoHot:

@@ -12,7 +12,7 @@ Every environment returns, from ``reset()`` and ``step(action)``, ONE dict of nu
     reward       np.float32           summed over the action repeat, 0 at reset
     is_first     bool                 True only on the reset observation
     is_last      bool                 True at the end of the episode (time limit or termination)
-    is_terminal  bool                 True only when the task itself terminated (never for time limits)
+    is_terminal  bool                 True only when the task itself terminated (not time limits)
     success      bool                 Meta-World only: success reached on any sub-step of this step
 
 Actions are float arrays of shape (A,) in [-1, 1]. Each env exposes ``obs_space`` (key -> (shape,
@@ -71,9 +71,8 @@ def _egl_works() -> bool:
     query_devices = ctypes.CFUNCTYPE(
         ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_int)
     )(query_ptr)
-    get_display = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.c_uint, ctypes.c_void_p, ctypes.c_void_p)(
-        display_ptr
-    )
+    get_display = ctypes.CFUNCTYPE(
+        ctypes.c_void_p, ctypes.c_uint, ctypes.c_void_p, ctypes.c_void_p)(display_ptr)
     egl.eglInitialize.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
     egl.eglTerminate.argtypes = [ctypes.c_void_p]
     devices = (ctypes.c_void_p * 16)()
@@ -439,6 +438,11 @@ def _shrink_geom(physics, name: str, radius: float) -> None:
         raise ValueError(f"geom {name!r} is neither a sphere nor a capsule")
 
 
+def _missing_package(exc: ModuleNotFoundError, package: str) -> bool:
+    """True when ``exc`` says that ``package`` itself (not one of its dependencies) is missing."""
+    return (exc.name or "").split(".")[0] == package
+
+
 def _import_dm_control_suite():
     """Import ``dm_control.suite``; a broken user-chosen GL backend fails here, in one line.
 
@@ -447,10 +451,10 @@ def _import_dm_control_suite():
     """
     try:
         from dm_control import suite
-    except ImportError as exc:
-        if "dm_control" in str(exc) or "dm-control" in str(exc):
+    except ModuleNotFoundError as exc:
+        if _missing_package(exc, "dm_control"):
             raise ImportError("dm_control is not installed: pip install dm-control") from exc
-        raise _render_error(exc) from exc
+        raise
     except Exception as exc:  # e.g. AttributeError from PyOpenGL without a GL library
         raise _render_error(exc) from exc
     return suite
@@ -591,7 +595,7 @@ class DMCEnv:
         return self._observation(time_step, 0.0, True)
 
     def step(self, action) -> dict:
-        """Apply an action in [−1, 1] for ``action_repeat`` control steps (early stop at the end)."""
+        """Apply an action in [−1, 1] for ``action_repeat`` control steps (stops at the end)."""
         if self._done:
             raise RuntimeError("episode is over (or not started): call reset() before step()")
         action = _as_action(action, self.action_dim)
@@ -661,10 +665,10 @@ class MetaWorldEnv:
             raise ValueError(f"{task!r} is not a Meta-World MT1 task")
         try:
             import metaworld
-        except ImportError as exc:
-            if "metaworld" in str(exc):
+        except ModuleNotFoundError as exc:
+            if _missing_package(exc, "metaworld"):
                 raise ImportError("metaworld is not installed: pip install metaworld") from exc
-            raise _render_error(exc) from exc
+            raise
         except Exception as exc:  # mujoco imports the MUJOCO_GL backend at import time
             raise _render_error(exc) from exc
 

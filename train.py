@@ -61,11 +61,13 @@ class Config:
     batch_size: int = _field(16, "B, replay sequences per update")
     batch_length: int = _field(64, "T, steps per replay sequence")
     action_repeat: int = _field(2, "frames per agent step")
+    image_size: int = _field(64, "rendered image side (a multiple of 16; the paper uses 64)")
     eval_every: int = _field(10_000, "frames between evaluations (also at frame 0)")
     eval_episodes: int = _field(10, "greedy episodes per evaluation")
     log_every: int = _field(5_000, "frames between train metric logs")
     replay_capacity: int = _field(500_000, "replay transitions kept (about 22 KB each at 12M)")
     lr: float = _field(4e-5, "LaProp learning rate (one for all modules)")
+    warmup: int = _field(1000, "updates of linear learning-rate warm-up")
     horizon: int = _field(15, "imagination horizon H")
     fast_render: bool = _field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     compile: bool | None = _field(None, "torch.compile the model (default: on for CUDA)")
@@ -87,13 +89,15 @@ class ConfigError(ValueError):
 
 def check_config(cfg: Config) -> None:
     """Raise ConfigError with one clear line for a value that cannot work."""
-    positive = ("steps", "envs", "train_ratio", "batch_size", "batch_length", "action_repeat",
-                "eval_every", "eval_episodes", "log_every", "replay_capacity", "horizon", *MODEL_FIELDS)
+    positive = ("steps", "envs", "train_ratio", "batch_size", "batch_length", "action_repeat", "image_size",
+                "eval_every", "eval_episodes", "log_every", "replay_capacity", "horizon", "warmup", *MODEL_FIELDS)
     for name in positive:
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(cfg, name)}")
     if cfg.batch_size * cfg.batch_length < 2:
         raise ConfigError("--batch-size × --batch-length must be at least 2: the R2 correlation needs samples")
+    if cfg.image_size % 16:
+        raise ConfigError(f"--image-size must be a multiple of 16 (four 2× poolings), got {cfg.image_size}")
     if cfg.deter % cfg.blocks:
         raise ConfigError(f"--deter {cfg.deter} must be divisible by --blocks {cfg.blocks}")
     if cfg.replay_capacity // cfg.envs < cfg.batch_length + 1:
@@ -182,7 +186,8 @@ def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.dev
     from agent import Agent
     amp = cfg.amp if cfg.amp is not None else device.type == "cuda"
     model = {name: getattr(cfg, name) for name in MODEL_FIELDS}
-    agent = Agent(obs_space, action_dim, model=model, lr=cfg.lr, horizon=cfg.horizon, amp=amp).to(device)
+    agent = Agent(obs_space, action_dim, model=model, lr=cfg.lr, warmup=cfg.warmup,
+                  horizon=cfg.horizon, amp=amp).to(device)
     compile_on = cfg.compile if cfg.compile is not None else device.type == "cuda"
     if compile_on:
         # The per-step modules run many small kernels; compiling them fuses those.
@@ -223,11 +228,11 @@ class Logger:
             return
         self.last_print = now
         fps = (step - self.start_step) / max(now - self.start_time, 1e-6)
-        eta = (self.total - step) / max(fps, 1e-6)
+        eta = datetime.timedelta(seconds=int((self.total - step) / fps)) if fps > 0 else "?"
         bar = int(30 * step / self.total)
         evaluation = f" eval {self.last_eval:.1f}" if self.last_eval is not None else ""
         line = (f"[{'#' * bar}{'.' * (30 - bar)}] {step}/{self.total} frames {fps:.1f} fps "
-                f"{updates} updates ETA {datetime.timedelta(seconds=int(eta))}{evaluation}")
+                f"{updates} updates ETA {eta}{evaluation}")
         print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
 
 
@@ -291,7 +296,8 @@ def main(cfg: Config) -> dict:
     if not os.access(logdir, os.W_OK):
         raise ConfigError(f"--logdir {logdir} is not writable")
 
-    env_kwargs = dict(obs=cfg.obs, action_repeat=cfg.action_repeat, fast_render=cfg.fast_render)
+    env_kwargs = dict(obs=cfg.obs, size=(cfg.image_size, cfg.image_size), action_repeat=cfg.action_repeat,
+                      fast_render=cfg.fast_render)
     train_envs = envs.VectorEnv(cfg.task, cfg.seed, 1 if cfg.dry_run else cfg.envs, **env_kwargs)
     obs_space, action_dim = train_envs.obs_space, train_envs.action_dim
     agent = build_agent(cfg, obs_space, action_dim, device)

@@ -49,6 +49,7 @@ def run_random(task, steps=3, seed=0, **kwargs):
 
 
 def test_task_lists_have_the_papers_counts():
+    """TASKS holds SPEC §10's 20 + 5 + 50 tasks (+ synthetic) and list_tasks prints them all."""
     assert {k: len(v) for k, v in envs.TASKS.items()} == {
         "dmc": 20, "dmc_subtle": 5, "metaworld": 50, "synthetic": 1}
     listing = envs.list_tasks()
@@ -56,6 +57,7 @@ def test_task_lists_have_the_papers_counts():
 
 
 def test_dmc_names_are_parsed_with_the_suite_list():
+    """domain_task names split by dm_control's task list, not at the first underscore."""
     assert envs._parse_dmc_name("ball_in_cup_catch") == ("ball_in_cup", "catch")
     assert envs._parse_dmc_name("finger_turn_hard") == ("finger", "turn_hard")
     assert envs._parse_dmc_name("cartpole_balance_sparse") == ("cartpole", "balance_sparse")
@@ -69,6 +71,7 @@ def test_dmc_names_are_parsed_with_the_suite_list():
                                             ("mw_button-press-topdwn", "mw_button-press-topdown"),
                                             ("reacher_subtel", "reacher_subtle")])
 def test_unknown_task_gives_one_line_with_close_match(typo, expected):
+    """A typo fails with one line naming the intended task and the listing command."""
     with pytest.raises(ValueError) as info:
         envs.make_env(typo, 0)
     message = str(info.value)
@@ -77,6 +80,7 @@ def test_unknown_task_gives_one_line_with_close_match(typo, expected):
 
 
 def test_bad_arguments_give_clear_errors():
+    """Bad obs / action_repeat / action shape give one-line ValueErrors."""
     with pytest.raises(ValueError, match="obs must be"):
         envs.make_env("synthetic_dot", 0, obs="rgb")
     with pytest.raises(ValueError, match="action_repeat"):
@@ -91,6 +95,7 @@ def test_bad_arguments_give_clear_errors():
 
 
 def test_synthetic_dot_shapes_and_episode_length():
+    """synthetic_dot: 64×64 uint8 images, 50 agent steps, time limit → is_last only."""
     env = envs.make_env("synthetic_dot", 0)
     assert env.obs_space == {"image": ((64, 64, 3), np.dtype(np.uint8))} and env.action_dim == 2
     obs = env.reset()
@@ -105,6 +110,7 @@ def test_synthetic_dot_shapes_and_episode_length():
 
 
 def test_synthetic_dot_dynamics_and_reward_match_a_naive_reference():
+    """Positions and summed rewards equal a scalar loop of the stated dynamics."""
     env = envs.make_env("synthetic_dot", 3, obs="state")
     assert env.obs_space == {"state": ((2,), np.dtype(np.float32))}
     position = env.reset()["state"].astype(np.float64)
@@ -125,6 +131,7 @@ def test_synthetic_dot_dynamics_and_reward_match_a_naive_reference():
 
 
 def test_synthetic_dot_image_shows_target_at_centre_and_agent_at_p():
+    """The red disc is drawn at p, the green target at the centre, on black."""
     pixels = envs.make_env("synthetic_dot", 5)
     state = envs.make_env("synthetic_dot", 5, obs="state")
     image, position = pixels.reset()["image"], state.reset()["state"]
@@ -139,7 +146,9 @@ def test_synthetic_dot_image_shows_target_at_centre_and_agent_at_p():
 
 
 def test_synthetic_dot_is_deterministic_given_the_seed():
+    """Same seed → identical frames over two episodes; another seed differs."""
     def rollout(seed):
+        """Frames of two 50-step episodes with a fixed action."""
         env = envs.make_env("synthetic_dot", seed)
         frames = [env.reset()["image"]]
         for _ in range(2):  # two episodes: the start positions come from the seeded generator
@@ -160,12 +169,14 @@ def test_synthetic_dot_is_deterministic_given_the_seed():
                                        ("mw_reach", "pixels"), ("mw_reach", "state"),
                                        ("synthetic_dot", "pixels")])
 def test_representative_task_per_suite(task, obs):
+    """One task per suite constructs, resets and steps with the documented obs format."""
     obs_dict = run_random(task, obs=obs)
     if task.startswith("mw_"):
         assert isinstance(obs_dict["success"], (bool, np.bool_))
 
 
 def test_dmc_state_is_all_observations_flattened_in_suite_order():
+    """DMC state = the suite's observation arrays flattened in key order, float32."""
     env = envs.make_env("walker_walk", 0, obs="state")
     obs = env.reset()
     time_step_obs = env._env._task.get_observation(env.physics)
@@ -176,6 +187,7 @@ def test_dmc_state_is_all_observations_flattened_in_suite_order():
 
 
 def test_dmc_cameras():
+    """Camera 2 for quadruped, 3 for fish, 0 otherwise (SPEC §10.1, §10.2)."""
     assert envs.make_env("quadruped_walk", 0)._camera == 2
     assert envs.make_env("fish_swim", 0)._camera == 3
     assert envs.make_env("cheetah_run", 0)._camera == 0
@@ -183,6 +195,7 @@ def test_dmc_cameras():
 
 
 def test_same_seed_gives_same_first_frame():
+    """Same seed → same first frame for DMC and Meta-World; a different seed differs."""
     for task in ("walker_walk", "mw_reach"):
         first = [envs.make_env(task, seed).reset()["image"] for seed in (7, 7, 8)]
         np.testing.assert_array_equal(first[0], first[1])
@@ -201,7 +214,31 @@ def test_time_limit_sets_is_last_not_is_terminal():
             assert not obs["is_terminal"]
 
 
+def test_dmc_discount_zero_is_terminal_and_actions_map_onto_spec_bounds():
+    """Standard DMC never terminates, so a terminal step is faked by wrapping the dm_env step:
+    LAST with discount 0 must give is_terminal (and is_last), and stop the action repeat."""
+    import dm_env
+
+    env = envs.make_env("cartpole_balance", 0, obs="state")
+    env.reset()
+    inner_step, received = env._env.step, []
+
+    def terminating_step(action):
+        """Step the real env, then report a termination (discount 0)."""
+        received.append(np.array(action))
+        time_step = inner_step(action)
+        return dm_env.termination(reward=1.0, observation=time_step.observation)
+
+    env._env.step = terminating_step
+    env._low, env._high = np.array([-3.0]), np.array([5.0])  # pretend spec bounds [-3, 5]
+    obs = env.step(np.array([0.5]))
+    assert obs["is_terminal"] and obs["is_last"] and obs["reward"] == 1.0
+    assert len(received) == 1  # the repeat stopped at the episode end
+    np.testing.assert_allclose(received[0], [-3.0 + (0.5 + 1) / 2 * 8.0])
+
+
 def test_fast_render_switches_off_shadows_multisampling_reflections():
+    """fast_render zeroes offsamples, shadows and reflectance, and changes the image."""
     env = envs.make_env("walker_walk", 0, fast_render=True)
     model = env.physics.model
     assert model.vis.quality.offsamples == 0
@@ -236,6 +273,7 @@ def model_size(physics, kind, name):
 
 @pytest.mark.parametrize("task", envs.TASKS["dmc_subtle"])
 def test_subtle_sizes_equal_spec_and_differ_from_original(task):
+    """Subtle sizes equal SPEC §10.2, are smaller than DMC's, and masses are unchanged."""
     subtle, original = envs.make_env(task, 0), envs.make_env(ORIGINAL_TASK[task], 0)
     subtle.reset(), original.reset()  # reacher/finger write the target size at episode start
     for (kind, name), size in SPEC_SUBTLE_SIZES[task].items():
@@ -262,6 +300,7 @@ def reward_at_offset(task, offset):
 
 def test_subtle_sizes_change_the_success_tolerance():
     # Reacher: reward 1 inside target + finger radius (hard 0.025, subtle 0.015).
+    """The shrunk sizes reach the tasks' reward tolerances, not only the images."""
     assert reward_at_offset("reacher_hard", 0.02) == pytest.approx(1.0)
     assert reward_at_offset("reacher_subtle", 0.02) < 1.0
     # Point mass: tolerance and margin are the target radius (easy 0.015, subtle 0.0025).
@@ -279,6 +318,7 @@ def test_subtle_sizes_change_the_success_tolerance():
 
 
 def test_metaworld_rerandomises_goal_between_resets():
+    """With the freeze flag off, each reset draws a new goal (part of the MT1 state)."""
     env = envs.make_env("mw_push", 0, obs="state")
     goals = [env.reset()["state"][36:39].copy() for _ in range(3)]  # goal is in the MT obs
     assert not np.allclose(goals[0], goals[1]) and not np.allclose(goals[1], goals[2])
@@ -286,6 +326,7 @@ def test_metaworld_rerandomises_goal_between_resets():
 
 
 def test_metaworld_reports_success_with_scripted_policy():
+    """Meta-World's scripted reach policy reaches success=True; success does not terminate."""
     from metaworld.policies import SawyerReachV3Policy
 
     env, policy = envs.make_env("mw_reach", 0, obs="state"), SawyerReachV3Policy()
@@ -298,11 +339,13 @@ def test_metaworld_reports_success_with_scripted_policy():
 
 
 def test_metaworld_success_on_any_substep():
+    """success is True when the env reported it on any sub-step of the action repeat."""
     env = envs.make_env("mw_reach", 0, obs="state")
     env.reset()
     inner_step, calls = env._env.step, []
 
     def step_with_success_on_first_substep(action):
+        """Step the real env, reporting success only on the first call."""
         state, reward, terminated, truncated, info = inner_step(action)
         calls.append(1)
         return state, reward, terminated, truncated, dict(info, success=float(len(calls) == 1))
@@ -320,6 +363,7 @@ def test_metaworld_frames_are_upright():
     MuJoCo render, before the flip) shows the opposite."""
 
     def wood_share(rows):
+        """Share of wood-brown pixels among ``rows``."""
         red, green, blue = (rows[..., channel].astype(int) for channel in range(3))
         return ((red - green > 15) & (green - blue > 6) & (red > 60)).mean()
 
@@ -337,6 +381,7 @@ def test_metaworld_frames_are_upright():
 
 
 def test_backend_respects_user_choice_and_reports_missing_packages(monkeypatch):
+    """MUJOCO_GL kept when set; EGL → OSMesa fallback; else one line naming the packages."""
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     assert envs._select_gl_backend() is None and os.environ["MUJOCO_GL"] == "osmesa"
     monkeypatch.delenv("MUJOCO_GL")
@@ -360,6 +405,7 @@ def test_backend_respects_user_choice_and_reports_missing_packages(monkeypatch):
 
 
 def test_egl_probe_runs():
+    """The ctypes backend probes run and return booleans on this machine."""
     assert isinstance(envs._egl_works(), bool) and isinstance(envs._osmesa_works(), bool)
 
 
@@ -403,6 +449,7 @@ def test_vector_env_autoreset_matches_single_env_reference(num_envs):
 
 @pytest.mark.slow
 def test_vector_env_metaworld_has_success_key():
+    """A 2-process Meta-World VectorEnv stacks state and success."""
     vec = envs.VectorEnv("mw_reach", 0, 2, obs="state")
     try:
         obs = vec.reset()
@@ -418,4 +465,5 @@ def test_vector_env_metaworld_has_success_key():
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ALL_PAPER_TASKS)
 def test_every_paper_task_constructs_resets_and_steps(task):
+    """Each of the 75 paper tasks builds, resets and steps with random actions."""
     run_random(task, steps=3)

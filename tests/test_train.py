@@ -1,0 +1,154 @@
+"""train.py: the Config and its flags, bad input, the dry run, a short run's outputs, and the
+end-to-end learning test on the synthetic pixel task (no MuJoCo)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*args, timeout=300):
+    """Run ``python train.py ARGS`` in a subprocess; returns the CompletedProcess."""
+    env = {**os.environ, "OMP_NUM_THREADS": "2"}
+    return subprocess.run([sys.executable, "train.py", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout, env=env)
+
+
+# ------------------------------------------------------------------------------ config
+def test_flags_are_generated_from_every_config_field():
+    parser_flags = run_cli("--help").stdout
+    for field in train.Config.__dataclass_fields__:
+        assert "--" + field.replace("_", "-") in parser_flags
+
+
+def test_size_preset_then_explicit_flags():
+    cfg = train.parse_args(["--size", "debug", "--units", "48", "--steps", "1e4"])
+    assert cfg.deter == train.SIZES["debug"]["deter"]  # from the preset
+    assert cfg.units == 48  # explicit flag wins over the preset
+    assert cfg.steps == 10_000 and isinstance(cfg.steps, int)
+    assert train.parse_args([]).deter == 2048  # the default is the official 12M model
+    with pytest.raises(dataclasses_frozen_error()):
+        cfg.steps = 5  # frozen
+
+
+def dataclasses_frozen_error():
+    import dataclasses
+    return dataclasses.FrozenInstanceError
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--task", "walker_wlak"], "walker_walk"),
+    (["--steps", "0"], "--steps must be a positive integer"),
+    (["--batch-size", "1", "--batch-length", "1"], "at least 2"),
+    (["--device", "cuda:0"] if not torch.cuda.is_available() else ["--device", "tpu"], "--device"),
+])
+def test_bad_input_is_one_clear_line(tmp_path, args, message):
+    marker = tmp_path / "keep.txt"
+    marker.write_text("earlier results")
+    result = run_cli("--size", "debug", "--logdir", str(tmp_path), *args, timeout=120)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    error_lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(error_lines) == 1 and message in error_lines[0], result.stderr
+    assert marker.read_text() == "earlier results"  # nothing in the logdir was touched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+
+
+def test_non_integer_steps_rejected_by_argparse():
+    result = run_cli("--steps", "2.5")
+    assert result.returncode == 2 and "expects an integer" in result.stderr
+
+
+def test_list_tasks_prints_every_suite():
+    result = run_cli("--list-tasks", timeout=60)
+    assert result.returncode == 0
+    for name in ("walker_walk", "reacher_subtle", "mw_button-press-topdown", "synthetic_dot"):
+        assert name in result.stdout
+
+
+# ------------------------------------------------------------------------------ dry run
+def test_dry_run_smoke_synthetic():
+    result = run_cli("--task", "synthetic_dot", "--size", "debug", "--dry-run")
+    assert result.returncode == 0, result.stderr
+    assert "update time" in result.stderr and "parameters:" in result.stderr
+
+
+def test_dry_run_smoke_walker_renders():
+    """The README's first command, at the debug size: MuJoCo renders headless here."""
+    result = run_cli("--task", "walker_walk", "--size", "debug", "--dry-run")
+    assert result.returncode == 0, result.stderr
+    assert "rendered one observation: image (64, 64, 3)" in result.stderr
+    assert "update time" in result.stderr
+
+
+# ------------------------------------------------------------------------------ short run
+def small_config(logdir, **overrides):
+    base = dict(task="synthetic_dot", size="debug", steps=800, envs=2, batch_size=4, batch_length=8,
+                train_ratio=32, eval_every=400, eval_episodes=2, log_every=200, replay_capacity=4000,
+                logdir=str(logdir), **train.SIZES["debug"])
+    return train.Config(**{**base, **overrides})
+
+
+def test_short_run_writes_config_metrics_and_checkpoint(tmp_path):
+    cfg = small_config(tmp_path)
+    result = train.main(cfg)
+    assert json.loads((tmp_path / "config.json").read_text())["task"] == "synthetic_dot"
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in records if "eval/return" in r]
+    assert [r["step"] for r in evals] == [0, 400, 800]  # at frame 0, every eval_every, at the end
+    train_logs = [r for r in records if "train/loss/total" in r]
+    assert train_logs and all(np.isfinite(r["train/loss/total"]) for r in train_logs)
+    assert "train/wm/r2/effective_rank" in train_logs[0]  # the collapse monitor is logged
+    # Frames per update: B·T·repeat/train_ratio = 4·8·2/32 = 2, started after 66 iterations.
+    updates = train_logs[-1]["opt/updates"]
+    assert 0 < updates <= 800 / 2
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert checkpoint["counters"]["step"] == 800
+    assert set(checkpoint) >= {"agent", "optimizer", "counters", "config"}
+    assert "behavior.slow_critic.net.0.0.weight" in checkpoint["agent"]
+    assert "behavior.ret_norm.high" in checkpoint["agent"]
+    assert not list(tmp_path.glob("*.tmp"))  # the atomic write left no temporary file
+    assert result["eval/length"] == 50
+
+
+# ------------------------------------------------------------------------------ learning
+def random_policy_return(episodes=20, seed=123):
+    import envs
+    env = envs.make_env("synthetic_dot", seed)
+    rng = np.random.default_rng(seed)
+    total = []
+    for _ in range(episodes):
+        obs, score = env.reset(), 0.0
+        while not obs["is_last"]:
+            obs = env.step(rng.uniform(-1, 1, env.action_dim))
+            score += obs["reward"]
+        total.append(score)
+    return float(np.mean(total))
+
+
+def test_end_to_end_learning_beats_random_policy(tmp_path):
+    """The debug agent learns to steer the dot to the centre from pixels within a few minutes.
+
+    A random policy scores about −54 per episode; moving straight to the centre scores about
+    −5. The agent must beat the random policy by a clear margin.
+    """
+    random_return = random_policy_return()
+    cfg = small_config(tmp_path, steps=LEARN_STEPS, batch_size=16, batch_length=16, train_ratio=64,
+                       eval_every=LEARN_STEPS, eval_episodes=10, lr=LEARN_LR, warmup=50, envs=2,
+                       replay_capacity=LEARN_STEPS)
+    result = train.main(cfg)
+    print(f"random {random_return:.1f}, learned {result['eval/return']:.1f}")
+    assert result["eval/return"] > random_return + 20, (random_return, result)
+
+
+LEARN_STEPS = 12_000
+LEARN_LR = 3e-4
