@@ -34,6 +34,8 @@ from world_model import WorldModel
 # SPEC §4.5: the scale of every loss term; the names must equal those the losses return.
 LOSS_SCALES = {"dyn": 1.0, "rep": 0.1, "r2": 0.05, "reward": 1.0, "cont": 1.0,
                "policy": 1.0, "value": 1.0, "repval": 0.3}
+# The decoder baseline (SPEC §12) replaces "r2" with the reconstruction terms, at scale 1.0.
+DECODER_SCALES = {"image": 1.0, "state": 1.0}
 
 
 class Agent(nn.Module):
@@ -60,7 +62,11 @@ class Agent(nn.Module):
                                     units=model.get("units", 256), horizon=horizon)
         self.action_dim, self.discrete = action_dim, discrete
         self.lr, self.agc, self.warmup, self.amp = lr, agc, warmup, amp
-        self.scales = {**LOSS_SCALES, **(loss_scales or {})}
+        scales = dict(LOSS_SCALES)
+        if self.world_model.rep_loss == "dreamer":
+            del scales["r2"]
+            scales.update({name: DECODER_SCALES[name] for name in obs_space})  # image and/or state
+        self.scales = {**scales, **(loss_scales or {})}
         self.trained = [p for p in self.parameters() if p.requires_grad]  # slow critic excluded
         self.optimizer = LaProp(self.trained, lr=warmup_lr(0, lr, warmup), eps=eps)
         self.register_buffer("updates", torch.zeros((), dtype=torch.int64))
@@ -69,8 +75,13 @@ class Agent(nn.Module):
     def parameter_counts(self) -> dict:
         """Trainable parameters per module (the slow critic is not trained, so not counted)."""
         wm, ac = self.world_model, self.behavior
-        counts = {"encoder": wm.encoder, "rssm": wm.rssm, "projector": wm.projector,
-                  "reward": wm.reward, "cont": wm.cont, "actor": ac.actor, "critic": ac.critic}
+        counts = {"encoder": wm.encoder, "rssm": wm.rssm}
+        if wm.rep_loss == "r2":
+            counts["projector"] = wm.projector
+        else:
+            counts.update({name: getattr(wm, name) for name in ("decoder", "state_decoder")
+                           if getattr(wm, name) is not None})
+        counts.update({"reward": wm.reward, "cont": wm.cont, "actor": ac.actor, "critic": ac.critic})
         counts = {name: count_parameters(module) for name, module in counts.items()}
         counts["total"] = sum(counts.values())
         return counts

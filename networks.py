@@ -7,6 +7,7 @@ r"""Network building blocks of R2-Dreamer (paper §2, SPEC §1–2, §4.3–4.4,
 * ``ConvEncoder`` — 4 × [conv5 → maxpool2 → RMSNorm → SiLU] on 64×64 images → E = 1024.
 * ``MLPEncoder`` — symlog then 3 hidden layers, for ``--obs state``.
 * ``Projector`` — the bias-free linear map F → E of the R2 loss (SPEC §4.2).
+* ``ConvDecoder`` — the DreamerV3 image decoder of the ``--rep-loss dreamer`` baseline (SPEC §12).
 
 Shapes: N rows of a flattened batch, H×W×C an image (channels last), F feature, E embedding.
 """
@@ -167,6 +168,49 @@ class Projector(nn.Module):
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.linear(feat)
+
+
+class ConvDecoder(nn.Module):
+    r"""DreamerV3's image decoder, for the decoder baseline (``--rep-loss dreamer``, SPEC §12).
+
+        x = SiLU(RMSNorm(BlockLinear_G(h) + MLP_{2U}(z)))  reshaped to a 4×4×C map, C = 4·depth
+        3 × [nearest 2× upsample → conv5 → RMSNorm → SiLU]   channels depth·(4, 3, 2)
+        nearest 2× upsample → conv5 → 3 channels → sigmoid   (64×64×3 in [0, 1])
+
+    The z path is one hidden layer of 2U followed by a linear map (our reading of "MLP 2U").
+    Shapes: stoch (..., S·K), deter (..., D) → (..., H, W, 3).
+    """
+
+    def __init__(self, stoch_size: int, deter: int, blocks: int, units: int, depth: int = 16,
+                 mults=(2, 3, 4, 4), kernel: int = 5, image_size: int = 64):
+        super().__init__()
+        self.minres = image_size // 2 ** len(mults)  # 4 for 64×64
+        channels = [depth * m for m in mults][::-1]  # 64, 64, 48, 32 at depth 16
+        self.channels = channels[0]
+        flat = self.minres ** 2 * self.channels
+        self.from_deter = BlockLinear(deter, flat, blocks)
+        self.from_stoch = nn.Sequential(hidden_layer(stoch_size, 2 * units), linear(2 * units, flat))
+        self.in_norm = nn.RMSNorm(self.channels, eps=RMS_EPS)
+        self.convs, self.norms = nn.ModuleList(), nn.ModuleList()
+        for cin, cout in zip(channels, channels[1:] + [3]):
+            conv = nn.Conv2d(cin, cout, kernel, padding=kernel // 2)
+            init_(conv.weight, cin * kernel * kernel)
+            nn.init.zeros_(conv.bias)
+            self.convs.append(conv)
+            if cout != 3:
+                self.norms.append(nn.RMSNorm(cout, eps=RMS_EPS))
+
+    def forward(self, stoch: torch.Tensor, deter: torch.Tensor) -> torch.Tensor:
+        lead = deter.shape[:-1]
+        x = self.from_deter(deter.reshape(-1, deter.shape[-1])) + self.from_stoch(stoch.reshape(-1, stoch.shape[-1]))
+        x = x.reshape(-1, self.minres, self.minres, self.channels)  # (N, 4, 4, C) channels last
+        x = F.silu(self.in_norm(x)).permute(0, 3, 1, 2)  # NCHW view of channels-last memory
+        for index, conv in enumerate(self.convs):
+            x = conv(F.interpolate(x, scale_factor=2, mode="nearest"))
+            if index < len(self.norms):
+                x = F.silu(self.norms[index](x.permute(0, 2, 3, 1))).permute(0, 3, 1, 2)
+        image = torch.sigmoid(x.permute(0, 2, 3, 1))  # (N, H, W, 3)
+        return image.reshape(*lead, *image.shape[1:])
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -69,6 +69,8 @@ class Config:
     lr: float = _field(4e-5, "LaProp learning rate (one for all modules)")
     warmup: int = _field(1000, "updates of linear learning-rate warm-up")
     horizon: int = _field(15, "imagination horizon H")
+    rep_loss: str = _field("r2", "representation loss: r2 (R2-Dreamer) or dreamer (DreamerV3 decoder baseline)",
+                           choices=("r2", "dreamer"))
     fast_render: bool = _field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     compile: bool | None = _field(None, "torch.compile the model (default: on for CUDA)")
     amp: bool | None = _field(None, "bf16 autocast for the update (default: on for CUDA)")
@@ -185,7 +187,7 @@ def to_torch(obs: dict, device: torch.device) -> dict:
 def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.device):
     from agent import Agent
     amp = cfg.amp if cfg.amp is not None else device.type == "cuda"
-    model = {name: getattr(cfg, name) for name in MODEL_FIELDS}
+    model = {name: getattr(cfg, name) for name in MODEL_FIELDS} | {"rep_loss": cfg.rep_loss}
     agent = Agent(obs_space, action_dim, model=model, lr=cfg.lr, warmup=cfg.warmup,
                   horizon=cfg.horizon, amp=amp).to(device)
     compile_on = cfg.compile if cfg.compile is not None else device.type == "cuda"

@@ -21,8 +21,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from distributions import TwoHot, symexp_bins
-from networks import ConvEncoder, MLP, MLPEncoder, Projector
+from distributions import TwoHot, symexp_bins, symlog
+from networks import ConvDecoder, ConvEncoder, MLP, MLPEncoder, Projector
 from r2_loss import redundancy_reduction_loss
 from rssm import RSSM, kl_loss
 
@@ -68,16 +68,23 @@ class WorldModel(nn.Module):
     def __init__(self, obs_space: dict, action_dim: int, deter: int = 2048, hidden: int = 256,
                  stoch: int = 32, classes: int = 16, blocks: int = 8, depth: int = 16,
                  units: int = 256, unimix: float = 0.01, free_nats: float = 1.0,
-                 r2_lambda: float = 5e-4, bins: int = 255):
+                 r2_lambda: float = 5e-4, bins: int = 255, rep_loss: str = "r2"):
         super().__init__()
-        self.free_nats, self.r2_lambda = free_nats, r2_lambda
+        if rep_loss not in ("r2", "dreamer"):
+            raise ValueError(f"unknown rep_loss {rep_loss!r}: use 'r2' or 'dreamer'")
+        self.free_nats, self.r2_lambda, self.rep_loss = free_nats, r2_lambda, rep_loss
         self.encoder = Encoder(obs_space, depth, units)
         embed = self.encoder.out_features
         self.rssm = RSSM(embed, action_dim, deter, hidden, stoch, classes, blocks, unimix)
         feat = self.rssm.feat_size
         self.reward = MLP(feat, units, 1, bins, outscale=0.0)  # starts predicting exactly 0
         self.cont = MLP(feat, units, 1, 1, outscale=1.0)
-        self.projector = Projector(feat, embed)
+        if rep_loss == "r2":
+            self.projector = Projector(feat, embed)
+        else:  # the DreamerV3 baseline: a decoder (and a symlog-MSE state head) instead of P
+            self.decoder = ConvDecoder(stoch * classes, deter, blocks, units, depth,
+                                       image_size=obs_space["image"][0][0]) if "image" in obs_space else None
+            self.state_decoder = MLP(feat, units, 3, obs_space["state"][0][0]) if "state" in obs_space else None
         self.register_buffer("bins", symexp_bins(bins), persistent=False)
 
     def reward_dist(self, feat: torch.Tensor) -> TwoHot:
@@ -87,6 +94,31 @@ class WorldModel(nn.Module):
     def cont_prob(self, feat: torch.Tensor) -> torch.Tensor:
         """p_c(c = 1 | f), the soft continue probability: (..., F) → (...)."""
         return torch.sigmoid(self.cont(feat).squeeze(-1).float())
+
+    def representation_loss(self, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
+                            with_rank: bool = False):
+        r"""The term that keeps the latent informative: L_R2 (default) or the decoder's NLL.
+
+        r2:       L_R2 = redundancy_reduction_loss(P f_t, sg(e_t)) over all N = B·T samples
+        dreamer:  L_image = Σ_pixels (x̂_t − o_t/255)²  and/or  L_state = Σ (x̂_t − symlog s_t)²,
+                  means over B·T (SPEC §12; the DreamerV3 baseline)
+
+        Returns: losses dict ({"r2"} or {"image", "state"}) and metrics dict.
+        """
+        if self.rep_loss == "r2":
+            flat_feat = feat.reshape(-1, feat.shape[-1])  # (N, F)
+            r2, metrics = redundancy_reduction_loss(
+                self.projector(flat_feat), embed.reshape(-1, embed.shape[-1]), self.r2_lambda, with_rank)
+            return {"r2": r2}, {f"r2/{k}": v for k, v in metrics.items()}
+        losses = {}
+        if self.decoder is not None:
+            recon = self.decoder(post["stoch"].flatten(-2), post["deter"])  # (B, T, H, W, 3)
+            target = batch["image"].to(recon.dtype) / 255.0
+            losses["image"] = (recon.float() - target.float()).square().sum((-3, -2, -1)).mean()
+        if self.state_decoder is not None:
+            pred = self.state_decoder(feat).float()
+            losses["state"] = (pred - symlog(batch["state"].float())).square().sum(-1).mean()
+        return losses, {}
 
     def loss(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor, with_rank: bool = False):
         r"""World-model losses on one replay batch (SPEC §4; scales are applied by the caller).
@@ -101,7 +133,8 @@ class WorldModel(nn.Module):
                 is_first (B, T), is_terminal (B, T).
             stoch, deter: (B, S, K), (B, D) context latent before step 0.
         Returns:
-            losses: dict name → scalar (unscaled means).
+            losses: dict name → scalar (unscaled means): dyn, rep, r2 (or image/state for the
+                decoder baseline), reward, cont.
             metrics: dict name → scalar tensor (detached).
             post: dict stoch (B, T, S, K), deter (B, T, D), feat (B, T, F) — *not* detached:
                 the replay value loss backpropagates through ``feat`` (SPEC §5.10).
@@ -110,18 +143,16 @@ class WorldModel(nn.Module):
         post = self.rssm.observe(embed, batch["prev_action"], batch["is_first"], stoch, deter)
         feat = self.rssm.feature(post["stoch"], post["deter"])  # (B, T, F)
         dyn, rep = kl_loss(post["post_logits"], post["prior_logits"], self.free_nats)  # (B, T)
-        flat_feat = feat.reshape(-1, feat.shape[-1])  # (N, F)
-        r2, r2_metrics = redundancy_reduction_loss(
-            self.projector(flat_feat), embed.reshape(-1, embed.shape[-1]), self.r2_lambda, with_rank)
+        rep_losses, rep_metrics = self.representation_loss(batch, post, feat, embed, with_rank)
         reward_nll = -self.reward_dist(feat).log_prob(batch["reward"].float())  # (B, T)
         cont_target = 1.0 - batch["is_terminal"].float()
         cont_nll = F.binary_cross_entropy_with_logits(
             self.cont(feat).squeeze(-1).float(), cont_target, reduction="none")  # (B, T)
-        losses = {"dyn": dyn.mean(), "rep": rep.mean(), "r2": r2,
+        losses = {"dyn": dyn.mean(), "rep": rep.mean(), **rep_losses,
                   "reward": reward_nll.mean(), "cont": cont_nll.mean()}
         with torch.no_grad():
             post_ent = self.rssm.dist(post["post_logits"]).entropy().sum(-1).mean()
             prior_ent = self.rssm.dist(post["prior_logits"]).entropy().sum(-1).mean()
-        metrics = {f"r2/{k}": v for k, v in r2_metrics.items()}
+        metrics = dict(rep_metrics)
         metrics.update({"post_entropy": post_ent, "prior_entropy": prior_ent})
         return losses, metrics, {"stoch": post["stoch"], "deter": post["deter"], "feat": feat}
