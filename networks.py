@@ -25,6 +25,20 @@ from distributions import symlog
 RMS_EPS = 1e-4  # SPEC §1: every RMSNorm uses eps = 1e-4
 
 
+class RMSNorm(nn.RMSNorm):
+    r"""RMSNorm over the last dimension, y = x / √(mean(x²) + ε) · g, computed in float32.
+
+    ε = 1e-4, g initialised to 1, no bias (SPEC §1). Under bf16 autocast the input is upcast so
+    that the fused kernel runs with the fp32 scale, and the output is cast back.
+    """
+
+    def __init__(self, dim: int, eps: float = RMS_EPS):
+        super().__init__(dim, eps=eps)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.rms_norm(x.float(), self.normalized_shape, self.weight, self.eps).to(x.dtype)
+
+
 def init_(weight: torch.Tensor, fan_in: int, outscale: float = 1.0) -> torch.Tensor:
     r"""Truncated-normal init in place: w ~ N(0, σ²) cut at ±2σ, σ = 1.1368·√(1/fan_in), times outscale.
 
@@ -49,7 +63,7 @@ def linear(in_features: int, out_features: int, bias: bool = True, outscale: flo
 
 def hidden_layer(in_features: int, units: int) -> nn.Sequential:
     """Linear (with bias) → RMSNorm → SiLU, the hidden layer used everywhere (SPEC §1)."""
-    return nn.Sequential(linear(in_features, units), nn.RMSNorm(units, eps=RMS_EPS), nn.SiLU())
+    return nn.Sequential(linear(in_features, units), RMSNorm(units), nn.SiLU())
 
 
 class MLP(nn.Module):
@@ -122,7 +136,7 @@ class ConvEncoder(nn.Module):
             init_(conv.weight, cin * kernel * kernel)
             nn.init.zeros_(conv.bias)
             self.convs.append(conv)
-            self.norms.append(nn.RMSNorm(cout, eps=RMS_EPS))
+            self.norms.append(RMSNorm(cout))
         final = image_size // 2 ** len(mults)
         self.out_features = channels[-1] * final * final
 
@@ -190,7 +204,7 @@ class ConvDecoder(nn.Module):
         flat = self.minres ** 2 * self.channels
         self.from_deter = BlockLinear(deter, flat, blocks)
         self.from_stoch = nn.Sequential(hidden_layer(stoch_size, 2 * units), linear(2 * units, flat))
-        self.in_norm = nn.RMSNorm(self.channels, eps=RMS_EPS)
+        self.in_norm = RMSNorm(self.channels)
         self.convs, self.norms = nn.ModuleList(), nn.ModuleList()
         for cin, cout in zip(channels, channels[1:] + [3]):
             conv = nn.Conv2d(cin, cout, kernel, padding=kernel // 2)
@@ -198,7 +212,7 @@ class ConvDecoder(nn.Module):
             nn.init.zeros_(conv.bias)
             self.convs.append(conv)
             if cout != 3:
-                self.norms.append(nn.RMSNorm(cout, eps=RMS_EPS))
+                self.norms.append(RMSNorm(cout))
 
     def forward(self, stoch: torch.Tensor, deter: torch.Tensor) -> torch.Tensor:
         lead = deter.shape[:-1]

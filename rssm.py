@@ -20,7 +20,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from distributions import OneHotCategorical
-from networks import MLP, RMS_EPS, BlockLinear, hidden_layer, linear
+from networks import MLP, BlockLinear, RMSNorm, hidden_layer
 
 
 class RSSM(nn.Module):
@@ -50,7 +50,7 @@ class RSSM(nn.Module):
         # Block-GRU (steps 3–5): block g sees [chunk_g(h), x0, x1, x2].
         block_in = deter // blocks + 3 * hidden
         self.gru_hidden = BlockLinear(blocks * block_in, deter, blocks)
-        self.gru_norm = nn.RMSNorm(deter, eps=RMS_EPS)
+        self.gru_norm = RMSNorm(deter)
         self.gru_out = BlockLinear(deter, 3 * deter, blocks)
         # Posterior q(z | h, e) with 1 hidden layer and prior p(z | h) with 2 (SPEC §3.2–3.3).
         self.posterior_net = MLP(deter + embed_size, hidden, 1, stoch * classes)

@@ -1,0 +1,199 @@
+r"""Speed benchmark: ``python bench.py`` (issue: the paper's 1.59× claim, checked in this code).
+
+Times the full update step — forward, backward, AGC, LaProp step and the latent write-back —
+on fake data of the real shapes (64×64×3 images, walker's 6-d actions, B = 16, T = 64, the
+default 12M model) for R2-Dreamer and for the DreamerV3 decoder baseline, in fp32 and with
+bf16 autocast. The two agents alternate within each round so that machine drift hits both
+alike. It also counts the FLOPs of one update (torch.utils.flop_counter), measures the
+machine's matmul peak in the same run, and times environment collection (frames/s for 1 and N
+processes) against the bare renderer. Results are printed and written as JSON.
+
+    python bench.py                        # everything, default sizes (minutes on a CPU)
+    python bench.py --size debug --reps 1 --batch-length 8 --no-env   # a quick smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+import train
+from agent import Agent
+from replay import Replay
+
+ACTION_DIM = 6  # walker
+
+
+def fake_replay(agent: Agent, cfg: train.Config, batch_length: int, device) -> Replay:
+    """A replay filled with random data of the real shapes (enough steps for several slices)."""
+    obs_space = {"image": ((cfg.image_size, cfg.image_size, 3), np.uint8)}
+    spec = train.replay_spec(obs_space, ACTION_DIM, cfg)
+    steps, envs = 4 * (batch_length + 1), 4
+    replay = Replay(steps * envs, envs, spec, device=device, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    for t in range(steps):
+        replay.add({
+            "image": torch.randint(0, 256, (envs, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8, generator=gen),
+            "action": torch.rand(envs, ACTION_DIM, generator=gen) * 2 - 1,
+            "reward": torch.rand(envs, generator=gen),
+            "is_first": torch.full((envs,), t == 0), "is_last": torch.zeros(envs, dtype=torch.bool),
+            "is_terminal": torch.zeros(envs, dtype=torch.bool),
+            "stoch": torch.zeros(envs, cfg.stoch, cfg.classes), "deter": torch.zeros(envs, cfg.deter),
+        })
+    return replay
+
+
+def make_agent(cfg: train.Config, rep_loss: str, amp: bool, device) -> Agent:
+    model = {name: getattr(cfg, name) for name in train.MODEL_FIELDS} | {"rep_loss": rep_loss}
+    obs_space = {"image": ((cfg.image_size, cfg.image_size, 3), np.uint8)}
+    return Agent(obs_space, ACTION_DIM, model=model, amp=amp).to(device)
+
+
+def timed_update(agent: Agent, replay: Replay, batch: int, length: int) -> float:
+    sample = replay.sample(batch, length)
+    start = time.perf_counter()
+    _, stoch, deter = agent.update(sample)
+    replay.write_latents(sample, stoch, deter)
+    if stoch.is_cuda:
+        torch.cuda.synchronize()
+    return time.perf_counter() - start
+
+
+def count_flops(agent: Agent, replay: Replay, batch: int, length: int) -> dict:
+    """FLOPs of one update, total and by operator (GFLOP)."""
+    counter = FlopCounterMode(display=False)
+    with counter:
+        agent.update(replay.sample(batch, length))
+    by_op = {str(op).split(".")[-1]: flops / 1e9 for op, flops in counter.get_flop_counts()["Global"].items()}
+    return {"total": counter.get_total_flops() / 1e9, "by_op": dict(sorted(by_op.items(), key=lambda kv: -kv[1]))}
+
+
+def matmul_peak(dtype: torch.dtype, device, size: int = 2048, reps: int = 10) -> float:
+    """GFLOP/s of a large square matmul: the machine's practical peak for this dtype."""
+    a = torch.randn(size, size, device=device).to(dtype)
+    b = torch.randn(size, size, device=device).to(dtype)
+    for _ in range(2):
+        a @ b
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        a @ b
+        if a.is_cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - start)
+    return 2 * size ** 3 / min(times) / 1e9
+
+
+def bench_updates(cfg, args, device) -> dict:
+    results = {}
+    for amp in args.precisions:
+        agents = {rep: make_agent(cfg, rep, amp == "bf16", device) for rep in args.rep_losses}
+        replays = {rep: fake_replay(agents[rep], cfg, args.batch_length, device) for rep in agents}
+        times = {rep: [] for rep in agents}
+        for round_index in range(args.warmup + args.reps):  # alternate the agents every round
+            for rep, agent in agents.items():
+                seconds = timed_update(agent, replays[rep], args.batch_size, args.batch_length)
+                if round_index >= args.warmup:
+                    times[rep].append(seconds)
+        for rep, agent in agents.items():
+            flops = count_flops(agent, replays[rep], args.batch_size, args.batch_length)
+            median = statistics.median(times[rep])
+            results[f"{rep}/{amp}"] = {
+                "median_s": median, "min_s": min(times[rep]), "times_s": times[rep],
+                "gflop": flops["total"], "gflop_by_op": flops["by_op"],
+                "achieved_gflops": flops["total"] / median,
+                "params": agent.parameter_counts()["total"],
+            }
+        del agents, replays
+    return results
+
+
+def bench_collection(args) -> dict:
+    """Frames/s of VectorEnv with random actions for each env count, and of the bare renderer."""
+    import envs
+    out = {}
+    for task in args.env_tasks:
+        kwargs = dict(obs="pixels", action_repeat=2, fast_render=args.fast_render)
+        single = envs.make_env(task, 0, **kwargs)
+        physics = getattr(single, "physics", None)
+        if physics is not None and callable(getattr(single, "_render", None)):
+            single.reset()
+            start, renders = time.perf_counter(), 100
+            for _ in range(renders):
+                single._render()
+            out[f"{task}/bare_render_fps"] = renders / (time.perf_counter() - start)
+        single.close()
+        for num in args.env_counts:
+            vec = envs.VectorEnv(task, 0, num, **kwargs)
+            vec.reset()
+            rng = np.random.default_rng(0)
+            steps = args.env_steps
+            start = time.perf_counter()
+            for _ in range(steps):
+                vec.step(rng.uniform(-1, 1, (num, vec.action_dim)).astype(np.float32))
+            seconds = time.perf_counter() - start
+            vec.close()
+            # Renders/s (one render per agent step) and frames/s (action repeat included).
+            out[f"{task}/envs{num}_steps_per_s"] = steps * num / seconds
+            out[f"{task}/envs{num}_frames_per_s"] = 2 * steps * num / seconds
+    return out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--size", default="12M", choices=tuple(train.SIZES))
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--batch-length", type=int, default=64)
+    parser.add_argument("--reps", type=int, default=5, help="timed updates per agent and precision")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed updates first")
+    parser.add_argument("--precisions", default="fp32,bf16", type=lambda s: s.split(","))
+    parser.add_argument("--rep-losses", default="r2,dreamer", type=lambda s: s.split(","))
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--no-env", action="store_true", help="skip the collection benchmark")
+    parser.add_argument("--env-tasks", default="walker_walk", type=lambda s: s.split(","))
+    parser.add_argument("--env-counts", default="1,2", type=lambda s: [int(x) for x in s.split(",")])
+    parser.add_argument("--env-steps", type=int, default=200)
+    parser.add_argument("--fast-render", action="store_true")
+    parser.add_argument("--json", default="bench.json", help="where to write the results")
+    args = parser.parse_args(argv)
+    device = train.resolve_device(args.device)
+    cfg = train.Config(**train.SIZES[args.size])
+    info = {"machine": platform.processor() or platform.machine(), "cpus": torch.get_num_threads(),
+            "torch": torch.__version__, "device": str(device), "size": args.size,
+            "batch": [args.batch_size, args.batch_length]}
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+    peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
+    updates = bench_updates(cfg, args, device)
+    result = {"info": info, "matmul_peak_gflops": peaks, "updates": updates}
+    if not args.no_env:
+        result["collection"] = bench_collection(args)
+    print(f"machine: {info}")
+    print(f"matmul peak: fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
+    for name, row in updates.items():
+        peak = peaks[name.split("/")[1]]
+        print(f"update {name:>12}: median {row['median_s']:.3f} s, min {row['min_s']:.3f} s, "
+              f"{row['gflop']:.0f} GFLOP, {row['achieved_gflops']:.0f} GFLOP/s "
+              f"({100 * row['achieved_gflops'] / peak:.0f}% of peak)")
+    for amp in args.precisions:
+        if f"r2/{amp}" in updates and f"dreamer/{amp}" in updates:
+            ratio = updates[f"dreamer/{amp}"]["median_s"] / updates[f"r2/{amp}"]["median_s"]
+            result[f"speedup_r2_over_dreamer/{amp}"] = ratio
+            print(f"R2-Dreamer is {ratio:.2f}x faster than the decoder baseline ({amp})")
+    for name, value in result.get("collection", {}).items():
+        print(f"collection {name}: {value:.1f}")
+    with open(args.json, "w") as handle:
+        json.dump(result, handle, indent=2)
+    print(f"wrote {args.json}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
