@@ -1,0 +1,193 @@
+"""Tests of agent.py: the official parameter counts, a one-update smoke test at the debug size,
+the update's data convention, the NaN guard and acting (SPEC §4.5, §7.6, §11)."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from agent import LOSS_SCALES, Agent
+from replay import Replay
+
+DEBUG = dict(deter=64, hidden=32, stoch=8, classes=4, blocks=4, depth=4, units=32)
+OBS = {"image": ((64, 64, 3), torch.uint8)}
+A, B, T, ENVS = 3, 4, 8, 2
+
+
+def test_parameter_counts_of_the_default_model_equal_the_official_ones():
+    with torch.device("meta"):  # only the shapes matter: skip allocating and initialising 12M weights
+        counts = Agent(obs_space={"image": ((64, 64, 3), torch.uint8)}, action_dim=6).parameter_counts()
+    assert counts == {"encoder": 220_416, "rssm": 5_979_648, "projector": 2_621_440, "reward": 721_407,
+                      "cont": 656_129, "actor": 791_052, "critic": 853_503, "total": 11_843_595}
+    # two of them by hand: the bias-free projector F·E and the reward head
+    assert 2560 * 1024 == counts["projector"]
+    assert (2560 * 256 + 256) + 256 + (256 * 255 + 255) == counts["reward"]
+
+
+def test_loss_scales_are_the_official_ones():
+    assert LOSS_SCALES == {"dyn": 1.0, "rep": 0.1, "r2": 0.05, "reward": 1.0, "cont": 1.0,
+                           "policy": 1.0, "value": 1.0, "repval": 0.3}
+
+
+def make_agent(seed=0, **kwargs):
+    torch.manual_seed(seed)
+    return Agent(OBS, A, model=DEBUG, **kwargs)
+
+
+def random_replay(agent, steps=20, seed=1, encode_steps=False):
+    """A Replay filled with random observations; with ``encode_steps`` action[0] = step index."""
+    spec = {"image": ((64, 64, 3), torch.uint8), "action": ((A,), torch.float32), "reward": ((), torch.float32),
+            "is_first": ((), torch.bool), "is_last": ((), torch.bool), "is_terminal": ((), torch.bool),
+            "stoch": ((DEBUG["stoch"], DEBUG["classes"]), torch.float32), "deter": ((DEBUG["deter"],), torch.float32)}
+    replay = Replay(steps * ENVS, ENVS, spec, seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    for t in range(steps):
+        action = torch.rand(ENVS, A, generator=gen) * 2 - 1
+        if encode_steps:
+            action[:, 0] = t
+        replay.add({"image": torch.randint(0, 256, (ENVS, 64, 64, 3), dtype=torch.uint8, generator=gen),
+                    "action": action, "reward": torch.randn(ENVS, generator=gen),
+                    "is_first": torch.full((ENVS,), t % 9 == 0), "is_last": torch.full((ENVS,), t % 9 == 8),
+                    "is_terminal": torch.rand(ENVS, generator=gen) < 0.05,
+                    "stoch": F.one_hot(torch.randint(0, DEBUG["classes"], (ENVS, DEBUG["stoch"]), generator=gen),
+                                       DEBUG["classes"]).float(),
+                    "deter": torch.randn(ENVS, DEBUG["deter"], generator=gen)})
+    return replay
+
+
+def snapshot(agent):
+    return [p.detach().clone() for p in agent.trained]
+
+
+def test_smoke_one_update_at_debug_size():
+    agent = make_agent()
+    replay = random_replay(agent)
+    sample = replay.sample(B, T)
+    before = snapshot(agent)
+    metrics, stoch, deter = agent.update(sample, with_rank=True)
+    assert int(agent.updates) == 1 and int(agent.skipped) == 0
+    assert metrics["opt/finite"] == 1.0
+    assert all(math.isfinite(v) for v in metrics.values()), {k: v for k, v in metrics.items() if not math.isfinite(v)}
+    for name in LOSS_SCALES:
+        assert f"loss/{name}" in metrics
+    assert metrics["opt/lr"] == pytest.approx(4e-8)  # the first warm-up step
+    assert any(not torch.equal(b, p) for b, p in zip(before, agent.trained)), "weights changed"
+    assert stoch.shape == (B, T, DEBUG["stoch"], DEBUG["classes"]) and deter.shape == (B, T, DEBUG["deter"])
+    assert not stoch.requires_grad and not deter.requires_grad
+    replay.write_latents(sample, stoch, deter)
+    time, env = sample["time_index"][:, 1:], sample["env_index"][:, None]
+    assert replay.data["deter"][time, env].shape == (B, T, DEBUG["deter"])
+
+
+def test_optimizer_covers_every_trainable_parameter_but_not_the_slow_critic():
+    agent = make_agent()
+    trained = {id(p) for p in agent.trained}
+    assert trained == {id(p) for group in agent.optimizer.param_groups for p in group["params"]}
+    assert not any(id(p) in trained for p in agent.behavior.slow_critic.parameters())
+    all_trainable = [p for p in agent.parameters() if p.requires_grad]
+    assert len(all_trainable) == len(agent.trained)
+
+
+def test_update_feeds_stored_previous_action_and_context_latent(monkeypatch):
+    agent = make_agent()
+    replay = random_replay(agent, encode_steps=True)
+    sample = replay.sample(B, T)
+    seen = {}
+    original = agent.world_model.loss
+
+    def capture(batch, stoch, deter, with_rank=False):
+        seen.update(batch=batch, stoch=stoch, deter=deter)
+        return original(batch, stoch, deter, with_rank)
+
+    monkeypatch.setattr(agent.world_model, "loss", capture)
+    agent.update(sample)
+    batch = seen["batch"]
+    assert batch["image"].shape == (B, T, 64, 64, 3)
+    assert torch.equal(batch["image"], sample["image"][:, 1:])  # data = positions 1..T
+    assert torch.equal(batch["reward"], sample["reward"][:, 1:])
+    data_step = batch["action"][..., 0]  # stored step index of each data position
+    assert torch.equal(batch["prev_action"][..., 0], data_step - 1), "o_t goes with the stored a_{t−1}"
+    assert torch.equal(batch["prev_action"][:, 1:], batch["action"][:, :-1])
+    torch.testing.assert_close(seen["stoch"], sample["stoch"][:, 0])  # position 0 = context latent
+    torch.testing.assert_close(seen["deter"], sample["deter"][:, 0])
+
+
+def test_nan_reward_skips_the_step():
+    agent = make_agent()
+    replay = random_replay(agent)
+    sample = replay.sample(B, T)
+    sample["reward"] = sample["reward"].clone()
+    sample["reward"][1, 3] = float("nan")  # a data position (position 0 is context only)
+    before = snapshot(agent)
+    metrics, _, _ = agent.update(sample)
+    assert int(agent.skipped) == 1 and int(agent.updates) == 0
+    assert metrics["opt/finite"] == 0.0
+    assert all(torch.equal(b, p) for b, p in zip(before, agent.trained)), "weights unchanged"
+    assert not agent.optimizer.state or all(not s for s in agent.optimizer.state.values())
+    assert all(p.grad is None for p in agent.trained)
+    # a clean batch afterwards trains normally
+    agent.update(replay.sample(B, T))
+    assert int(agent.updates) == 1 and int(agent.skipped) == 1
+
+
+def test_nan_gradient_skips_the_step():
+    agent = make_agent()
+    replay = random_replay(agent)
+    before = snapshot(agent)
+    weight = agent.behavior.actor.net[0][0].weight
+    handle = weight.register_hook(lambda grad: torch.full_like(grad, float("nan")))
+    metrics, _, _ = agent.update(replay.sample(B, T))
+    handle.remove()
+    assert int(agent.skipped) == 1 and int(agent.updates) == 0 and metrics["opt/finite"] == 0.0
+    assert all(torch.equal(b, p) for b, p in zip(before, agent.trained))
+
+
+def act_inputs(agent, num=3, seed=2):
+    gen = torch.Generator().manual_seed(seed)
+    obs = {"image": torch.randint(0, 256, (num, 64, 64, 3), dtype=torch.uint8, generator=gen),
+           "is_first": torch.tensor([True] * num)}
+    return obs, agent.initial_state(num)
+
+
+def test_act_shapes_and_greedy_mode():
+    agent = make_agent()
+    obs, state = act_inputs(agent)
+    stoch0, deter0, prev0 = state
+    assert stoch0.shape == (3, 8, 4) and deter0.shape == (3, 64) and prev0.shape == (3, A)
+    assert not stoch0.any() and not deter0.any() and not prev0.any()
+    action, (stoch, deter, prev_action) = agent.act(obs, state, explore=True)
+    assert action.shape == (3, A) and stoch.shape == (3, 8, 4) and deter.shape == (3, 64)
+    assert torch.equal(prev_action, action)
+    torch.testing.assert_close(stoch.sum(-1), torch.ones(3, 8))
+
+    torch.manual_seed(5)
+    greedy, (stoch, deter, _) = agent.act(obs, state, explore=False)
+    with torch.no_grad():
+        feat = agent.world_model.rssm.feature(stoch, deter)
+        mode = torch.tanh(agent.behavior.actor(feat)[..., :A])
+    torch.testing.assert_close(greedy, mode)  # the mode, not a sample
+    torch.manual_seed(5)
+    again, _ = agent.act(obs, state, explore=False)
+    assert torch.equal(greedy, again)  # deterministic given the latent noise
+    torch.manual_seed(5)
+    sampled, _ = agent.act(obs, state, explore=True)
+    assert not torch.allclose(sampled, greedy)
+
+
+def test_act_discrete_gives_one_hot_actions():
+    torch.manual_seed(0)
+    agent = Agent(OBS, A, discrete=True, model=DEBUG)
+    obs, state = act_inputs(agent)
+    action, _ = agent.act(obs, state, explore=True)
+    torch.testing.assert_close(action.sum(-1), torch.ones(3))
+    greedy, _ = agent.act(obs, state, explore=False)
+    assert ((greedy == 0) | (greedy == 1)).all() and (greedy.sum(-1) == 1).all()
+
+
+def test_smoke_update_under_bf16_autocast():
+    agent = make_agent(amp=True)
+    replay = random_replay(agent)
+    metrics, stoch, deter = agent.update(replay.sample(B, T))
+    assert metrics["opt/finite"] == 1.0 and int(agent.updates) == 1
+    assert all(p.dtype == torch.float32 for p in agent.parameters())

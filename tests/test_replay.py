@@ -1,0 +1,136 @@
+"""Tests of replay.py: slice alignment, the ring's wrap-around, latent write-back (SPEC §8)."""
+
+import numpy as np
+import pytest
+import torch
+
+from replay import Replay
+
+ENVS = 3
+
+
+def spec(stoch=(3, 4), deter=5, action=2, image=(4, 4, 3)):
+    return {"image": (image, torch.uint8), "action": ((action,), torch.float32), "reward": ((), torch.float32),
+            "is_first": ((), torch.bool), "is_last": ((), torch.bool), "is_terminal": ((), torch.bool),
+            "stoch": (stoch, torch.float32), "deter": ((deter,), torch.float32)}
+
+
+def step_encoding(t):
+    """Step t of every env, each field encoding (t, env): reward = t + 1000·env, action = (t, env)."""
+    env = torch.arange(ENVS, dtype=torch.float32)
+    return {"image": torch.full((ENVS, 4, 4, 3), t % 256, dtype=torch.uint8),
+            "action": torch.stack([torch.full((ENVS,), float(t)), env], -1),
+            "reward": t + 1000 * env,
+            "is_first": torch.full((ENVS,), t % 7 == 0), "is_last": torch.zeros(ENVS, dtype=torch.bool),
+            "is_terminal": torch.zeros(ENVS, dtype=torch.bool),
+            "stoch": torch.full((ENVS, 3, 4), float(t)), "deter": torch.full((ENVS, 5), float(t))}
+
+
+def filled(steps, length=20, seed=0):
+    replay = Replay(length * ENVS, ENVS, spec(), seed=seed)
+    for t in range(steps):
+        replay.add(step_encoding(t))
+    return replay
+
+
+def test_sample_positions_are_consecutive_per_env():
+    replay = filled(15)
+    assert len(replay) == 15 * ENVS and replay.can_sample(14) and not replay.can_sample(15)
+    sample = replay.sample(64, 5)
+    assert sample["reward"].shape == (64, 6) and sample["action"].shape == (64, 6, 2)
+    assert sample["image"].shape == (64, 6, 4, 4, 3) and sample["stoch"].shape == (64, 6, 3, 4)
+    assert sample["time_index"].shape == (64, 6) and sample["env_index"].shape == (64,)
+    step = sample["action"][..., 0]  # stored step index t
+    env = sample["action"][..., 1]
+    for b in range(64):
+        assert torch.equal(step[b], step[b, 0] + torch.arange(6, dtype=torch.float32)), "consecutive steps"
+        assert (env[b] == sample["env_index"][b]).all(), "one env per slice"
+        assert torch.equal(sample["reward"][b], step[b] + 1000 * env[b])
+        assert torch.equal(sample["time_index"][b].float(), step[b])  # no wrap yet: index = step
+        assert (sample["is_first"][b] == (step[b] % 7 == 0)).all()
+        assert (sample["image"][b, :, 0, 0, 0].float() == step[b]).all()
+
+
+def test_update_convention_prev_action_is_stored_action_one_step_earlier():
+    """Agent.update feeds o_t with a_{t−1}: batch = positions 1..T, prev_action = action[:, :-1]."""
+    replay = filled(15)
+    sample = replay.sample(32, 6)
+    batch = {name: value[:, 1:] for name, value in sample.items() if name not in ("time_index", "env_index")}
+    prev_action = sample["action"][:, :-1]  # as in Agent.update
+    data_step = batch["reward"] - 1000 * sample["env_index"][:, None].float()  # step t of data position j
+    assert torch.equal(prev_action[..., 0], data_step - 1), "prev_action at data j = stored action of step t−1"
+    assert torch.equal(batch["action"][..., 0], data_step)
+    context_step = sample["stoch"][:, 0, 0, 0]
+    assert torch.equal(context_step, data_step[:, 0] - 1), "position 0 is the context latent"
+
+
+def test_uniform_sampling_reaches_every_valid_start_and_the_newest_step():
+    replay = filled(15)
+    sample = replay.sample(4000, 5)
+    starts = sample["action"][:, 0, 0]
+    assert set(starts.long().tolist()) == set(range(0, 15 - 5))
+    counts = np.bincount(starts.long().numpy(), minlength=10)
+    assert counts.min() > 300 and counts.max() < 500  # ≈ 400 each
+    assert set(sample["env_index"].tolist()) == set(range(ENVS))
+    assert sample["action"][:, -1, 0].max() == 14  # the newest step can be drawn
+
+
+def test_ring_wraparound_keeps_newest_steps_and_never_crosses_the_write_head():
+    length = 10
+    replay = filled(27, length=length)
+    assert len(replay) == length * ENVS and replay.pos == 27 % length
+    for e in range(ENVS):
+        kept = sorted((replay.data["reward"][:, e] - 1000 * e).long().tolist())
+        assert kept == list(range(17, 27)), "only the newest L steps are kept"
+    sample = replay.sample(3000, 4)
+    step = sample["action"][..., 0]
+    assert (torch.diff(step, dim=1) == 1).all(), "a slice never jumps from the newest to the oldest step"
+    assert step.min() == 17 and step.max() == 26
+    assert set(step[:, 0].long().tolist()) == set(range(17, 27 - 4))
+
+
+def test_write_latents_writes_exactly_positions_1_to_T():
+    replay = filled(15)
+    before = {name: store.clone() for name, store in replay.data.items()}
+    sample = replay.sample(5, 4)
+    stoch = torch.arange(5 * 4 * 12, dtype=torch.float32).reshape(5, 4, 3, 4) + 1000
+    deter = torch.arange(5 * 4 * 5, dtype=torch.float32).reshape(5, 4, 5) + 5000
+    replay.write_latents(sample, stoch, deter)
+    # Expected contents cell by cell: the writers of each (time, env) cell among positions 1..T.
+    writers = {}
+    for b in range(5):
+        env = int(sample["env_index"][b])
+        for k in range(1, 5):
+            writers.setdefault((int(sample["time_index"][b, k]), env), []).append((b, k - 1))
+    for t in range(replay.length):
+        for e in range(ENVS):
+            if (t, e) in writers:
+                options = writers[(t, e)]
+                assert any(torch.equal(replay.data["stoch"][t, e], stoch[b, k]) and
+                           torch.equal(replay.data["deter"][t, e], deter[b, k]) for b, k in options)
+            else:
+                assert torch.equal(replay.data["stoch"][t, e], before["stoch"][t, e])
+                assert torch.equal(replay.data["deter"][t, e], before["deter"][t, e])
+    for name in before:
+        if name not in ("stoch", "deter"):
+            assert torch.equal(replay.data[name], before[name]), name
+    # position 0 of each slice is the context and is not written (unless another slice covers it)
+    b = 0
+    t0, e0 = int(sample["time_index"][b, 0]), int(sample["env_index"][b])
+    if (t0, e0) not in writers:
+        assert torch.equal(replay.data["deter"][t0, e0], before["deter"][t0, e0])
+
+
+def test_bytes_per_step():
+    full = spec(stoch=(32, 16), deter=2048, action=6, image=(64, 64, 3))
+    expected = 64 * 64 * 3 * 1 + 6 * 4 + 4 + 3 * 1 + 32 * 16 * 4 + 2048 * 4
+    assert Replay.bytes_per_step(full) == expected
+    assert 64 * 64 * 3 + 2048 * 4 + 32 * 16 * 4 == 22528  # ≈ 22 KB: image, h, z (SPEC §8)
+
+
+def test_capacity_checks():
+    with pytest.raises(ValueError):
+        Replay(3, ENVS, spec())
+    replay = filled(3)
+    with pytest.raises(AssertionError):
+        replay.sample(2, 3)
