@@ -101,8 +101,10 @@ class ReturnNormalizer(nn.Module):
     def update(self, ret: torch.Tensor) -> torch.Tensor:
         """Update the EMAs with a batch of returns (any shape); returns the new scale S."""
         q = torch.quantile(ret.detach().float().flatten(), torch.tensor(self.quantiles, device=ret.device))
-        self.low.lerp_(q[0], 1 - self.decay)
-        self.high.lerp_(q[1], 1 - self.decay)
+        # A non-finite batch (an update the NaN guard will skip) must not poison the EMAs.
+        finite = torch.isfinite(q).all()
+        self.low.copy_(torch.where(finite, self.low.lerp(q[0], 1 - self.decay), self.low))
+        self.high.copy_(torch.where(finite, self.high.lerp(q[1], 1 - self.decay), self.high))
         return self.scale()
 
     def scale(self) -> torch.Tensor:

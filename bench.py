@@ -157,13 +157,18 @@ def main(argv=None) -> dict:
     parser.add_argument("--rep-losses", default="r2,dreamer", type=lambda s: s.split(","))
     parser.add_argument("--device", default="auto")
     parser.add_argument("--no-env", action="store_true", help="skip the collection benchmark")
+    parser.add_argument("--no-updates", action="store_true", help="skip the update benchmark (collection only)")
     parser.add_argument("--env-tasks", default="walker_walk", type=lambda s: s.split(","))
     parser.add_argument("--env-counts", default="1,2", type=lambda s: [int(x) for x in s.split(",")])
     parser.add_argument("--env-steps", type=int, default=200)
     parser.add_argument("--fast-render", action="store_true")
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's malloc settings alone (to see what keep_freed_memory changes)")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
     args = parser.parse_args(argv)
     device = train.resolve_device(args.device)
+    if device.type == "cpu" and not args.default_allocator:
+        train.keep_freed_memory()  # as train.py does
     cfg = train.Config(**train.SIZES[args.size])
     info = {"machine": platform.processor() or platform.machine(), "cpus": torch.get_num_threads(),
             "torch": torch.__version__, "device": str(device), "size": args.size,
@@ -171,7 +176,7 @@ def main(argv=None) -> dict:
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
     peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
-    updates = bench_updates(cfg, args, device)
+    updates = {} if args.no_updates else bench_updates(cfg, args, device)
     result = {"info": info, "matmul_peak_gflops": peaks, "updates": updates}
     if not args.no_env:
         result["collection"] = bench_collection(args)

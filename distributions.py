@@ -93,6 +93,7 @@ class TwoHot:
     def __init__(self, logits: torch.Tensor, bins: torch.Tensor):
         self.logits = logits.float()
         self.bins = bins
+        self._log_probs = None  # log softmax, computed once however many targets are scored
 
     def mean(self) -> torch.Tensor:
         """(...) expected value in raw space."""
@@ -105,7 +106,9 @@ class TwoHot:
 
     def log_prob(self, target: torch.Tensor) -> torch.Tensor:
         """(...) log-likelihood of raw-space targets (no symlog: the bins are already raw)."""
-        return (twohot(target, self.bins) * self.logits.log_softmax(-1)).sum(-1)
+        if self._log_probs is None:
+            self._log_probs = self.logits.log_softmax(-1)
+        return (twohot(target, self.bins) * self._log_probs).sum(-1)
 
 
 class OneHotCategorical:
@@ -134,8 +137,10 @@ class OneHotCategorical:
         """(..., K) one-hot sample carrying the straight-through Gumbel-softmax gradient."""
         uniform = torch.rand_like(self.logits).clamp_(1e-20, 1.0)
         noisy = self.logits - torch.log(-torch.log(uniform))  # log p + Gumbel noise
+        hard = F.one_hot(noisy.argmax(-1), self.logits.shape[-1]).to(noisy.dtype)
+        if not noisy.requires_grad:  # imagination and acting: no gradient to carry
+            return hard
         soft = noisy.softmax(-1)
-        hard = F.one_hot(noisy.argmax(-1), self.logits.shape[-1]).to(soft.dtype)
         # Straight-through: forward value `hard`, gradient of `soft` (sg(hard − soft) + soft).
         return hard + soft - soft.detach()
 
