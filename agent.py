@@ -86,6 +86,19 @@ class Agent(nn.Module):
         counts["total"] = sum(counts.values())
         return counts
 
+    def compile_steps(self) -> "Agent":
+        r"""torch.compile the per-step pieces: they run many small elementwise kernels that
+        inductor fuses (the block-GRU gates, RMSNorm + SiLU, the heads). The RSSM loop itself
+        stays in Python, so compilation takes about a minute instead of many. Same mathematics.
+        """
+        rssm = self.world_model.rssm
+        for name in ("core", "posterior_logits", "prior_logits"):
+            setattr(rssm, name, torch.compile(getattr(rssm, name)))
+        for module in (self.world_model.encoder, self.world_model.reward, self.world_model.cont,
+                       self.behavior.actor, self.behavior.critic, self.behavior.slow_critic):
+            module.compile()
+        return self
+
     def _autocast(self, device: torch.device):
         if not self.amp:
             return contextlib.nullcontext()

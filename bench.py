@@ -50,10 +50,11 @@ def fake_replay(agent: Agent, cfg: train.Config, batch_length: int, device) -> R
     return replay
 
 
-def make_agent(cfg: train.Config, rep_loss: str, amp: bool, device) -> Agent:
+def make_agent(cfg: train.Config, rep_loss: str, amp: bool, device, compile_steps: bool = False) -> Agent:
     model = {name: getattr(cfg, name) for name in train.MODEL_FIELDS} | {"rep_loss": rep_loss}
     obs_space = {"image": ((cfg.image_size, cfg.image_size, 3), np.uint8)}
-    return Agent(obs_space, ACTION_DIM, model=model, amp=amp).to(device)
+    agent = Agent(obs_space, ACTION_DIM, model=model, amp=amp).to(device)
+    return agent.compile_steps() if compile_steps else agent
 
 
 def timed_update(agent: Agent, replay: Replay, batch: int, length: int) -> float:
@@ -94,7 +95,7 @@ def matmul_peak(dtype: torch.dtype, device, size: int = 2048, reps: int = 10) ->
 def bench_updates(cfg, args, device) -> dict:
     results = {}
     for amp in args.precisions:
-        agents = {rep: make_agent(cfg, rep, amp == "bf16", device) for rep in args.rep_losses}
+        agents = {rep: make_agent(cfg, rep, amp == "bf16", device, args.compile) for rep in args.rep_losses}
         replays = {rep: fake_replay(agents[rep], cfg, args.batch_length, device) for rep in agents}
         times = {rep: [] for rep in agents}
         for round_index in range(args.warmup + args.reps):  # alternate the agents every round
@@ -105,7 +106,7 @@ def bench_updates(cfg, args, device) -> dict:
         for rep, agent in agents.items():
             flops = count_flops(agent, replays[rep], args.batch_size, args.batch_length)
             median = statistics.median(times[rep])
-            results[f"{rep}/{amp}"] = {
+            results[f"{rep}/{amp}" + ("+compile" if args.compile else "")] = {
                 "median_s": median, "min_s": min(times[rep]), "times_s": times[rep],
                 "gflop": flops["total"], "gflop_by_op": flops["by_op"],
                 "achieved_gflops": flops["total"] / median,
@@ -162,6 +163,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--env-counts", default="1,2", type=lambda s: [int(x) for x in s.split(",")])
     parser.add_argument("--env-steps", type=int, default=200)
     parser.add_argument("--fast-render", action="store_true")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the per-step modules (Agent.compile_steps); warm-up includes compilation")
     parser.add_argument("--default-allocator", action="store_true",
                         help="leave glibc's malloc settings alone (to see what keep_freed_memory changes)")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
@@ -183,15 +186,16 @@ def main(argv=None) -> dict:
     print(f"machine: {info}")
     print(f"matmul peak: fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
     for name, row in updates.items():
-        peak = peaks[name.split("/")[1]]
+        peak = peaks[name.split("/")[1].split("+")[0]]
         print(f"update {name:>12}: median {row['median_s']:.3f} s, min {row['min_s']:.3f} s, "
               f"{row['gflop']:.0f} GFLOP, {row['achieved_gflops']:.0f} GFLOP/s "
               f"({100 * row['achieved_gflops'] / peak:.0f}% of peak)")
     for amp in args.precisions:
-        if f"r2/{amp}" in updates and f"dreamer/{amp}" in updates:
-            ratio = updates[f"dreamer/{amp}"]["median_s"] / updates[f"r2/{amp}"]["median_s"]
-            result[f"speedup_r2_over_dreamer/{amp}"] = ratio
-            print(f"R2-Dreamer is {ratio:.2f}x faster than the decoder baseline ({amp})")
+        key = amp + ("+compile" if args.compile else "")
+        if f"r2/{key}" in updates and f"dreamer/{key}" in updates:
+            ratio = updates[f"dreamer/{key}"]["median_s"] / updates[f"r2/{key}"]["median_s"]
+            result[f"speedup_r2_over_dreamer/{key}"] = ratio
+            print(f"R2-Dreamer is {ratio:.2f}x faster than the decoder baseline ({key})")
     for name, value in result.get("collection", {}).items():
         print(f"collection {name}: {value:.1f}")
     with open(args.json, "w") as handle:

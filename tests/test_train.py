@@ -93,7 +93,7 @@ def test_dry_run_smoke_walker_renders():
 # ------------------------------------------------------------------------------ short run
 def small_config(logdir, **overrides):
     base = dict(task="synthetic_dot", size="debug", steps=800, envs=2, batch_size=4, batch_length=8,
-                train_ratio=32, eval_every=400, eval_episodes=2, log_every=200, replay_capacity=4000,
+                train_ratio=8, eval_every=400, eval_episodes=2, log_every=200, replay_capacity=4000,
                 logdir=str(logdir), **train.SIZES["debug"])
     return train.Config(**{**base, **overrides})
 
@@ -108,9 +108,9 @@ def test_short_run_writes_config_metrics_and_checkpoint(tmp_path):
     train_logs = [r for r in records if "train/loss/total" in r]
     assert train_logs and all(np.isfinite(r["train/loss/total"]) for r in train_logs)
     assert "train/wm/r2/effective_rank" in train_logs[0]  # the collapse monitor is logged
-    # Frames per update: B·T·repeat/train_ratio = 4·8·2/32 = 2, started after 66 iterations.
+    # Frames per update: B·T·repeat/train_ratio = 4·8·2/8 = 8, started after 66 iterations.
     updates = train_logs[-1]["opt/updates"]
-    assert 0 < updates <= 800 / 2
+    assert 0 < updates <= 800 / 8
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     assert checkpoint["counters"]["step"] == 800
     assert set(checkpoint) >= {"agent", "optimizer", "counters", "config"}
@@ -139,16 +139,13 @@ def test_end_to_end_learning_beats_random_policy(tmp_path):
     """The debug agent learns to steer the dot to the centre from pixels within a few minutes.
 
     A random policy scores about −54 per episode; moving straight to the centre scores about
-    −5. The agent must beat the random policy by a clear margin.
+    −5. Measured with these settings (seed 0, 2-core CPU): about −12 after 6,000 frames
+    (~750 updates). The assertion asks for a clear margin over the random policy.
     """
     random_return = random_policy_return()
-    cfg = small_config(tmp_path, steps=LEARN_STEPS, batch_size=16, batch_length=16, train_ratio=64,
-                       eval_every=LEARN_STEPS, eval_episodes=10, lr=LEARN_LR, warmup=50, envs=2,
-                       replay_capacity=LEARN_STEPS)
+    cfg = small_config(tmp_path, steps=7000, envs=1, batch_size=16, batch_length=16, train_ratio=64,
+                       eval_every=7000, eval_episodes=10, lr=3e-4, warmup=50, image_size=32,
+                       log_every=1000, replay_capacity=7000)
     result = train.main(cfg)
     print(f"random {random_return:.1f}, learned {result['eval/return']:.1f}")
     assert result["eval/return"] > random_return + 20, (random_return, result)
-
-
-LEARN_STEPS = 12_000
-LEARN_LR = 3e-4
