@@ -8,6 +8,10 @@ r"""Train R2-Dreamer: ``python train.py --task walker_walk`` (paper Algorithm 1,
             write the fresh posteriors back into the replay
         at frame 0 and every `eval_every` frames: evaluate the greedy policy, checkpoint
 
+A run folder with a checkpoint.pt resumes where that checkpoint left off (checkpoint.py): the
+weights, optimiser, replay (kept on disk in <logdir>/replay), counters and random generators come
+back; the envs start new episodes. SIGTERM/SIGINT save a checkpoint before exiting.
+
 Everything configurable lives in the frozen ``Config`` below; ``--flags`` are generated from its
 fields, and the ``--size`` preset is applied before explicit flags. Importing this file has no
 side effects.
@@ -16,17 +20,20 @@ side effects.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import json
-import os
 import random
+import signal
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+import checkpoint
 
 # Model sizes (SPEC §11). `debug` is a tiny model for tests and CPU smoke runs.
 SIZES = {
@@ -39,6 +46,8 @@ SIZES = {
     "400M": dict(deter=12288, hidden=1536, stoch=32, classes=96, blocks=8, depth=96, units=1536),
 }
 MODEL_FIELDS = ("deter", "hidden", "stoch", "classes", "blocks", "depth", "units")
+# A resumed run must agree with its checkpoint on these; other settings (steps, eval_every, lr…) may change.
+RESUME_MUST_MATCH = ("task", "obs", "size", "rep_loss", "image_size", "envs", "action_repeat", *MODEL_FIELDS)
 
 
 def _field(default, help_text, **kw):
@@ -75,6 +84,7 @@ class Config:
     compile: bool | None = _field(None, "torch.compile the model (default: on for CUDA)")
     amp: bool | None = _field(None, "bf16 autocast for the update (default: on for CUDA)")
     dry_run: bool = _field(False, "build everything, render one observation, run one update, exit")
+    max_skips: int = _field(10, "stop after this many consecutive updates with a non-finite loss or gradient")
     # Model sizes: filled from the --size preset unless given explicitly.
     deter: int = _field(2048, "RSSM deterministic size D")
     hidden: int = _field(256, "RSSM hidden width")
@@ -92,7 +102,8 @@ class ConfigError(ValueError):
 def check_config(cfg: Config) -> None:
     """Raise ConfigError with one clear line for a value that cannot work."""
     positive = ("steps", "envs", "train_ratio", "batch_size", "batch_length", "action_repeat", "image_size",
-                "eval_every", "eval_episodes", "log_every", "replay_capacity", "horizon", "warmup", *MODEL_FIELDS)
+                "eval_every", "eval_episodes", "log_every", "replay_capacity", "horizon", "warmup", "max_skips",
+                *MODEL_FIELDS)
     for name in positive:
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(cfg, name)}")
@@ -127,7 +138,7 @@ def resolve_device(name: str) -> torch.device:
 
 def parse_args(argv=None) -> Config:
     """Build a Config from the command line: defaults, then the --size preset, then flags."""
-    parser = argparse.ArgumentParser(description="Train R2-Dreamer.", argument_default=argparse.SUPPRESS)
+    parser = _Parser(description="Train R2-Dreamer.", argument_default=argparse.SUPPRESS)
     parser.add_argument("--list-tasks", action="store_true", help="print every task by suite and exit")
     for field in dataclasses.fields(Config):
         flag = "--" + field.name.replace("_", "-")
@@ -148,6 +159,13 @@ def parse_args(argv=None) -> Config:
     return Config(**{**preset, **args})
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors (unknown flag, bad choice, bad number) are a ConfigError: one line."""
+
+    def error(self, message):
+        raise ConfigError(message)
+
+
 def _typed(kind, flag):
     def convert(text):
         try:
@@ -163,6 +181,26 @@ def _typed(kind, flag):
 
 
 # ----------------------------------------------------------------------------------- helpers
+def keep_freed_memory() -> bool:
+    r"""Ask glibc to keep freed memory for reuse instead of returning it to the kernel.
+
+    One update allocates and frees gigabytes of activations. By default glibc serves blocks
+    above a threshold with mmap and unmaps them on free, so every update page-faults the same
+    buffers in again (and the heap's trimming adds more of the same); this costs 20–30 % of the
+    update time on a CPU and drifts over a session. With mmap off (M_MMAP_MAX = 0) and no
+    trimming (M_TRIM_THRESHOLD at its maximum) the freed buffers are reused by the next update.
+    A no-op where libc is not glibc. Returns whether the setting was applied.
+    """
+    import ctypes
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_max = -1, -4  # from glibc's malloc.h
+    return bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, 2**31 - 1))
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -192,15 +230,16 @@ def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.dev
                   horizon=cfg.horizon, amp=amp).to(device)
     compile_on = cfg.compile if cfg.compile is not None else device.type == "cuda"
     if compile_on:
-        # The per-step modules run many small kernels; compiling them fuses those.
-        rssm = agent.world_model.rssm
-        rssm.core = torch.compile(rssm.core)
-        agent.world_model.encoder = torch.compile(agent.world_model.encoder)
+        agent.compile_steps()
     return agent
 
 
 class Logger:
-    """metrics.jsonl (+ TensorBoard when installed) and a one-line console progress bar."""
+    """metrics.jsonl (+ TensorBoard when installed) and a one-line console progress bar.
+
+    A resumed run passes ``start`` (the checkpoint's frame): the bar's rate counts from there, and
+    TensorBoard drops the events after it that the interrupted run had written.
+    """
 
     def __init__(self, logdir: Path, total: int, start: int = 0):
         self.path = logdir / "metrics.jsonl"
@@ -208,7 +247,7 @@ class Logger:
         self.last_eval = None
         try:
             from torch.utils.tensorboard import SummaryWriter
-            self.writer = SummaryWriter(str(logdir))
+            self.writer = SummaryWriter(str(logdir), purge_step=start + 1 if start else None)
         except Exception:  # tensorboard is optional
             self.writer = None
         self.tty = sys.stderr.isatty()
@@ -238,22 +277,71 @@ class Logger:
         print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
 
 
-def save_checkpoint(path: Path, agent, counters: dict, cfg: Config) -> None:
-    """Write the checkpoint atomically: temp file, flush, fsync, rename (never a torn file)."""
-    state = {"agent": agent.state_dict(), "optimizer": agent.optimizer.state_dict(),
-             "counters": counters, "config": dataclasses.asdict(cfg)}
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "wb") as handle:
-        torch.save(state, handle)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+@dataclasses.dataclass
+class Progress:
+    """The loop's counters (the update count lives in the agent); saved in every checkpoint."""
+
+    step: int = 0  # environment frames so far, action repeat included
+    iteration: int = 0  # loop iterations: one agent step in every env
+    episodes: int = 0  # finished training episodes
+    updates_due: float = 0.0  # updates owed to the train ratio (fractional)
+    next_eval: int = 0  # frame of the next evaluation and checkpoint
+    next_log: int = 0  # frame of the next train-metrics record
+    skips_in_a_row: int = 0  # consecutive updates skipped for a non-finite loss or gradient
 
 
-def evaluate(agent, env, episodes: int, device: torch.device) -> dict:
+def save_checkpoint(logdir: Path, agent, replay, progress: Progress, cfg: Config) -> None:
+    """Checkpoint the agent, the replay, the counters and the random generators (checkpoint.write)."""
+    counters = {**dataclasses.asdict(progress), "updates": int(agent.updates)}
+    checkpoint.write(logdir, agent, replay, counters, dataclasses.asdict(cfg), logdir / "metrics.jsonl")
+
+
+def check_replay_memory(cfg: Config, spec: dict, device: torch.device) -> None:
+    """Stop now if the full replay cannot fit (it fills lazily, so the OOM would come hours later)."""
+    from replay import Replay, available_memory
+    per_step = Replay.bytes_per_step(spec)
+    needed, free = cfg.replay_capacity // cfg.envs * cfg.envs * per_step, available_memory(device)
+    if free is not None and needed > free:
+        raise ConfigError(
+            f"the replay needs {needed / 2**30:.1f} GiB ({cfg.replay_capacity:,} transitions × {per_step:,} bytes) "
+            f"but {free / 2**30:.1f} GiB is available on {device}: lower --replay-capacity to at most "
+            f"{free // per_step:,} (or use --obs state, a smaller --image-size or --size)")
+
+
+def open_envs(cfg: Config, seed: int, count: int):
+    """``count`` envs of the task, env i seeded seed + i; their worker processes ignore SIGINT and
+    SIGTERM (the main process checkpoints, then closes them)."""
+    import envs
+    kwargs = dict(obs=cfg.obs, size=(cfg.image_size, cfg.image_size), action_repeat=cfg.action_repeat,
+                  fast_render=cfg.fast_render)
+    with env_setup_errors(), checkpoint.IgnoreStopSignals():
+        return envs.VectorEnv(cfg.task, seed, count, **kwargs)
+
+
+@contextlib.contextmanager
+def env_setup_errors():
+    """A failure to start the envs or render their first frame (envs.py says which packages or
+    MUJOCO_GL a missing rendering backend needs, in one line) becomes a ConfigError."""
+    try:
+        yield
+    except (RuntimeError, ImportError, OSError) as exc:
+        raise ConfigError((str(exc).strip().splitlines() or [type(exc).__name__])[0]) from None
+
+
+def env_seed(cfg: Config, step: int) -> int:
+    """Seed of env 0: ``seed`` for a fresh run. The envs' state cannot be checkpointed, so a run
+    resumed at frame ``step`` starts new episodes, from a seed drawn from (seed, step) so that
+    it does not replay the episodes the run began with."""
+    if step == 0:
+        return cfg.seed
+    return int(np.random.SeedSequence([cfg.seed, step]).generate_state(1)[0] % 2**30)
+
+
+def evaluate(agent, env, episodes: int, device: torch.device, stop=None) -> dict | None:
     r"""Mean return (and Meta-World success rate) of the greedy policy over ``episodes`` (SPEC §9).
 
     Runs rounds of one episode per env; after its first is_last an env's later data is ignored.
+    Returns None as soon as ``stop.signal`` is set (the run is being stopped).
     """
     returns, lengths, successes = [], [], []
     while len(returns) < episodes:
@@ -264,6 +352,8 @@ def evaluate(agent, env, episodes: int, device: torch.device) -> dict:
         success = np.zeros(env.num_envs, dtype=bool)
         done = np.zeros(env.num_envs, dtype=bool)
         while not done.all():
+            if stop is not None and stop.signal is not None:
+                return None
             action, state = agent.act(to_torch(obs, device), state, explore=False)
             obs = env.step(action.cpu().numpy())
             live = ~done
@@ -283,55 +373,98 @@ def evaluate(agent, env, episodes: int, device: torch.device) -> dict:
 
 
 # ----------------------------------------------------------------------------------- main
+class Stopped(Exception):
+    """SIGINT/SIGTERM arrived; a checkpoint was saved. ``exit_code`` is 128 + the signal number."""
+
+    def __init__(self, signum: int, step: int, logdir: Path):
+        super().__init__(f"stopped by {signal.Signals(signum).name} at frame {step}: checkpoint saved in "
+                         f"{logdir}; run the same command again to resume")
+        self.exit_code = 128 + signum
+
+
+class NonFiniteUpdates(RuntimeError):
+    """Too many consecutive updates had a NaN/Inf loss or gradient; the run stopped."""
+
+
 def main(cfg: Config) -> dict:
-    """Run training (or the dry run) for ``cfg``; returns the last evaluation's metrics."""
-    import envs
+    """Run training (or the dry run) for ``cfg``; returns the last evaluation's metrics.
+
+    A checkpoint.pt in the logdir is resumed from. Nothing in the logdir is written before the
+    checkpoint, the envs, the model and the replay have all been checked, so bad input leaves an
+    earlier run's files as they were.
+    """
     from replay import Replay
 
     check_config(cfg)
     device = resolve_device(cfg.device)
+    if device.type == "cpu":
+        keep_freed_memory()
     seed_everything(cfg.seed)
-    logdir = Path(cfg.logdir or f"runs/{cfg.task}/{datetime.datetime.now():%Y%m%d-%H%M%S}")
-    if logdir.exists() and not logdir.is_dir():
-        raise ConfigError(f"--logdir {logdir} is a file: give a folder")
-    logdir.mkdir(parents=True, exist_ok=True)
-    if not os.access(logdir, os.W_OK):
-        raise ConfigError(f"--logdir {logdir} is not writable")
-
-    env_kwargs = dict(obs=cfg.obs, size=(cfg.image_size, cfg.image_size), action_repeat=cfg.action_repeat,
-                      fast_render=cfg.fast_render)
-    train_envs = envs.VectorEnv(cfg.task, cfg.seed, 1 if cfg.dry_run else cfg.envs, **env_kwargs)
-    obs_space, action_dim = train_envs.obs_space, train_envs.action_dim
-    agent = build_agent(cfg, obs_space, action_dim, device)
-    print(json.dumps(dataclasses.asdict(cfg)), file=sys.stderr)
-    counts = agent.parameter_counts()
-    print("parameters: " + ", ".join(f"{name} {count:,}" for name, count in counts.items()), file=sys.stderr)
-    spec = replay_spec(obs_space, action_dim, cfg)
-
     if cfg.dry_run:
-        return dry_run(cfg, agent, train_envs, spec, device)
-
-    (logdir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-    replay = Replay(cfg.replay_capacity, cfg.envs, spec, device=device, seed=cfg.seed)
-    eval_envs = envs.VectorEnv(cfg.task, cfg.seed, min(cfg.eval_episodes, cfg.envs), **env_kwargs)
-    logger = Logger(logdir, cfg.steps)
-    frames_per_update = cfg.batch_size * cfg.batch_length * cfg.action_repeat / cfg.train_ratio
-    step = updates_due = iteration = episodes = 0
-    next_eval, next_log = 0, cfg.log_every
-    metrics, result = {}, {}
-    scores = np.zeros(cfg.envs)
-    obs = train_envs.reset()
-    state = agent.initial_state(cfg.envs, device)
+        return dry_run(cfg, device)
+    logdir = checkpoint.check_logdir(Path(cfg.logdir or f"runs/{cfg.task}/{datetime.datetime.now():%Y%m%d-%H%M%S}"))
+    counter_names = [field.name for field in dataclasses.fields(Progress)]
+    saved = checkpoint.read(logdir, dataclasses.asdict(cfg), RESUME_MUST_MATCH, counter_names)  # None: fresh
+    progress = Progress(next_log=cfg.log_every)
+    if saved:
+        progress = Progress(**{name: saved["counters"][name] for name in counter_names})
+        if progress.step >= cfg.steps:
+            print(f"the run in {logdir} is complete ({progress.step} frames): raise --steps to train longer",
+                  file=sys.stderr)
+            return {}
+    train_envs = open_envs(cfg, env_seed(cfg, progress.step), cfg.envs)
+    eval_envs = None
     try:
+        eval_envs = open_envs(cfg, env_seed(cfg, progress.step), min(cfg.eval_episodes, cfg.envs))
+        with env_setup_errors():
+            obs = train_envs.reset()  # new episodes, after a resume too (the envs' state is not saved)
+        agent = build_agent(cfg, train_envs.obs_space, train_envs.action_dim, device)
+        report_model(cfg, agent)
+        spec = replay_spec(train_envs.obs_space, train_envs.action_dim, cfg)
+        check_replay_memory(cfg, spec, device)
+        replay = Replay(cfg.replay_capacity, cfg.envs, spec, device=device, seed=cfg.seed, directory=logdir / "replay")
+        if saved:
+            for warning in checkpoint.restore(saved, agent, replay, logdir / "checkpoint.pt"):
+                print(f"warning: {warning}", file=sys.stderr)
+            print(f"resuming at frame {progress.step} ({int(agent.updates)} updates, {len(replay)} replay steps); "
+                  "the envs start new episodes", file=sys.stderr)
+        checkpoint.prepare(logdir, dataclasses.asdict(cfg), saved, replay)  # the first write to the logdir
+        logger = Logger(logdir, cfg.steps, start=progress.step)
+        return train(cfg, agent, replay, train_envs, eval_envs, obs, progress, logger, logdir, device,
+                     rng=saved["rng"] if saved else None)
+    finally:
+        train_envs.close()
+        if eval_envs is not None:
+            eval_envs.close()
+
+
+def train(cfg: Config, agent, replay, train_envs, eval_envs, obs: dict, progress: Progress, logger: Logger,
+          logdir: Path, device: torch.device, rng: dict | None = None) -> dict:
+    """The loop of Algorithm 1 from ``progress`` on: collect → update → evaluate → checkpoint."""
+    frames_per_update = cfg.batch_size * cfg.batch_length * cfg.action_repeat / cfg.train_ratio
+    p = progress
+    result = {}
+    scores = np.zeros(cfg.envs)
+    state = agent.initial_state(cfg.envs, device)
+    if rng is not None:
+        checkpoint.set_rng_state(rng)  # last: nothing since the checkpoint has drawn from them
+    with checkpoint.StopSignals() as stop:
         while True:
-            if step >= next_eval or step >= cfg.steps:
-                result = evaluate(agent, eval_envs, cfg.eval_episodes, device)
-                logger.write(step, result)
-                counters = {"step": step, "updates": int(agent.updates), "episodes": episodes}
-                save_checkpoint(logdir / "checkpoint.pt", agent, counters, cfg)
-                next_eval += cfg.eval_every
-                if step >= cfg.steps:
-                    break
+            saved_now = False
+            if p.step >= p.next_eval or p.step >= cfg.steps:
+                result = evaluate(agent, eval_envs, cfg.eval_episodes, device, stop)
+                if result is not None:  # None: a signal arrived during the evaluation
+                    logger.write(p.step, result)
+                    while p.next_eval <= p.step:
+                        p.next_eval += cfg.eval_every
+                    save_checkpoint(logdir, agent, replay, p, cfg)
+                    saved_now = True
+                    if p.step >= cfg.steps:
+                        break
+            if stop.signal is not None:  # a safe point: the counters, replay and agent agree
+                if not saved_now:
+                    save_checkpoint(logdir, agent, replay, p, cfg)
+                raise Stopped(stop.signal, p.step, logdir)
             # Act on the batch of envs; the action stored with o_t is the one taken after it.
             obs_t = to_torch(obs, device)
             action, state = agent.act(obs_t, state, explore=True)
@@ -339,41 +472,70 @@ def main(cfg: Config) -> dict:
             replay.add({**obs_t, "action": action, "stoch": state[0], "deter": state[1]})
             # Frames: an env that returned its reset observation added none this iteration.
             new_frames = cfg.action_repeat * int((~obs["is_first"]).sum())
-            step += new_frames
-            iteration += 1
+            p.step += new_frames
+            p.iteration += 1
             scores += obs["reward"]
             for index in np.flatnonzero(obs["is_last"]):
-                episodes += 1
-                logger.write(step, {"episode/return": float(scores[index])})
+                p.episodes += 1
+                logger.write(p.step, {"episode/return": float(scores[index])})
                 scores[index] = 0.0
             # Train once 66 iterations are collected, one update per frames_per_update frames.
-            if iteration > 65 and replay.can_sample(cfg.batch_length):
-                updates_due += new_frames / frames_per_update
-                while updates_due >= 1:
+            if p.iteration > 65 and replay.can_sample(cfg.batch_length):
+                p.updates_due += new_frames / frames_per_update
+                while p.updates_due >= 1:
                     sample = replay.sample(cfg.batch_size, cfg.batch_length)
-                    log_now = step >= next_log
+                    log_now = p.step >= p.next_log
                     metrics, stoch, deter = agent.update(sample, with_rank=log_now)
-                    replay.write_latents(sample, stoch, deter)
-                    updates_due -= 1
+                    p.updates_due -= 1
+                    if metrics["opt/finite"]:
+                        replay.write_latents(sample, stoch, deter)
+                        p.skips_in_a_row = 0
+                    else:  # agent.update skipped the step; its latents stay out of the replay too
+                        p.skips_in_a_row += 1
+                        logger.write(p.step, {"opt/skipped": int(agent.skipped), "opt/skips_in_a_row": p.skips_in_a_row})
+                        if p.skips_in_a_row >= cfg.max_skips:
+                            raise non_finite_stop(sample, logdir, p, int(agent.updates))
                     if log_now:
-                        logger.write(step, {f"train/{k}": v for k, v in metrics.items()}
+                        logger.write(p.step, {f"train/{k}": v for k, v in metrics.items()}
                                      | {"opt/updates": int(agent.updates), "opt/skipped": int(agent.skipped)})
-                        next_log += cfg.log_every
-            logger.progress(step, int(agent.updates))
+                        while p.next_log <= p.step:
+                            p.next_log += cfg.log_every
+            logger.progress(p.step, int(agent.updates))
             obs = train_envs.step(action.cpu().numpy())
-    finally:
-        train_envs.close()
-        eval_envs.close()
-    logger.progress(step, int(agent.updates), force=True)
+    logger.progress(p.step, int(agent.updates), force=True)
     print(file=sys.stderr)
     return result
 
 
-def dry_run(cfg: Config, agent, env, spec: dict, device: torch.device) -> dict:
+def non_finite_stop(sample: dict, logdir: Path, progress: Progress, updates: int) -> NonFiniteUpdates:
+    """Save the offending batch for inspection; the last checkpoint (before the skips) stays."""
+    path = logdir / "nonfinite_batch.pt"
+    checkpoint.atomic_write(path, lambda handle: torch.save({k: v.cpu() for k, v in sample.items()}, handle))
+    return NonFiniteUpdates(
+        f"{progress.skips_in_a_row} consecutive updates had a non-finite loss or gradient (frame {progress.step}, "
+        f"after {updates} good updates): saved the last batch to {path}; {logdir / 'checkpoint.pt'} "
+        "is the last good checkpoint (a lower --lr may help)")
+
+
+def report_model(cfg: Config, agent) -> None:
+    """Print the config and the parameter counts to stderr."""
+    print(json.dumps(dataclasses.asdict(cfg)), file=sys.stderr)
+    counts = agent.parameter_counts()
+    print("parameters: " + ", ".join(f"{name} {count:,}" for name, count in counts.items()), file=sys.stderr)
+
+
+def dry_run(cfg: Config, device: torch.device) -> dict:
     """Render one observation, run one full update on a batch made of it, report the time."""
     from replay import Replay
-    obs = env.reset()
-    env.close()
+    env = open_envs(cfg, cfg.seed, 1)
+    try:
+        with env_setup_errors():
+            obs = env.reset()
+    finally:
+        env.close()
+    agent = build_agent(cfg, env.obs_space, env.action_dim, device)
+    report_model(cfg, agent)
+    spec = replay_spec(env.obs_space, env.action_dim, cfg)
     if "image" in obs:
         image = obs["image"][0]
         print(f"rendered one observation: image {image.shape} {image.dtype}, mean {image.mean():.1f}", file=sys.stderr)
@@ -396,14 +558,21 @@ def dry_run(cfg: Config, agent, env, spec: dict, device: torch.device) -> dict:
 
 
 def cli(argv=None) -> int:
-    """Command-line entry: one clear line on stderr and exit code 2 for bad input."""
+    """Command-line entry: one `error:` line on stderr and exit code 2 for bad input, 3 when the
+    updates stay non-finite, 128 + signal after a checkpointing stop by SIGINT/SIGTERM."""
     try:
         main(parse_args(argv))
-    except ConfigError as exc:
+    except (ConfigError, checkpoint.CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except NonFiniteUpdates as exc:
+        print(f"\nerror: {exc}", file=sys.stderr)
+        return 3
+    except Stopped as exc:
+        print(f"\n{exc}", file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:
-        print("\ninterrupted", file=sys.stderr)
+        print("\ninterrupted (no checkpoint written since the last one)", file=sys.stderr)
         return 130
     return 0
 
