@@ -165,13 +165,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--fast-render", action="store_true")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the per-step modules (Agent.compile_steps); warm-up includes compilation")
-    parser.add_argument("--default-allocator", action="store_true",
-                        help="leave glibc's malloc settings alone (to see what keep_freed_memory changes)")
+    parser.add_argument("--keep-freed-memory", action="store_true",
+                        help="apply train.keep_freed_memory (glibc keeps freed buffers) to compare allocators")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
     args = parser.parse_args(argv)
     device = train.resolve_device(args.device)
-    if device.type == "cpu" and not args.default_allocator:
-        train.keep_freed_memory()  # as train.py does
+    if device.type == "cpu" and args.keep_freed_memory:
+        train.keep_freed_memory()  # as train.py --keep-freed-memory does
     cfg = train.Config(**train.SIZES[args.size])
     info = {"machine": platform.processor() or platform.machine(), "cpus": torch.get_num_threads(),
             "torch": torch.__version__, "device": str(device), "size": args.size,

@@ -83,6 +83,7 @@ class Config:
     fast_render: bool = _field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     compile: bool | None = _field(None, "torch.compile the model (default: on for CUDA)")
     amp: bool | None = _field(None, "bf16 autocast for the update (default: on for CUDA)")
+    keep_freed_memory: bool = _field(False, "CPU: glibc keeps freed memory for reuse (experimental, unmeasured)")
     dry_run: bool = _field(False, "build everything, render one observation, run one update, exit")
     max_skips: int = _field(10, "stop after this many consecutive updates with a non-finite loss or gradient")
     # Model sizes: filled from the --size preset unless given explicitly.
@@ -186,10 +187,11 @@ def keep_freed_memory() -> bool:
 
     One update allocates and frees gigabytes of activations. By default glibc serves blocks
     above a threshold with mmap and unmaps them on free, so every update page-faults the same
-    buffers in again (and the heap's trimming adds more of the same); this costs 20–30 % of the
-    update time on a CPU and drifts over a session. With mmap off (M_MMAP_MAX = 0) and no
+    buffers in again (and the heap's trimming adds more of the same); the official code loses
+    20–30 % of its update time to this on a 2-core CPU, drifting over a session. With mmap off (M_MMAP_MAX = 0) and no
     trimming (M_TRIM_THRESHOLD at its maximum) the freed buffers are reused by the next update.
-    A no-op where libc is not glibc. Returns whether the setting was applied.
+    A no-op where libc is not glibc. Returns whether the setting was applied. Opt-in
+    (``--keep-freed-memory``): its effect has not yet been measured on a quiet machine.
     """
     import ctypes
     try:
@@ -397,7 +399,7 @@ def main(cfg: Config) -> dict:
 
     check_config(cfg)
     device = resolve_device(cfg.device)
-    if device.type == "cpu":
+    if device.type == "cpu" and cfg.keep_freed_memory:
         keep_freed_memory()
     seed_everything(cfg.seed)
     if cfg.dry_run:
