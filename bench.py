@@ -123,8 +123,7 @@ def bench_collection(args) -> dict:
     for task in args.env_tasks:
         kwargs = dict(obs="pixels", action_repeat=2, fast_render=args.fast_render)
         single = envs.make_env(task, 0, **kwargs)
-        physics = getattr(single, "physics", None)
-        if physics is not None and callable(getattr(single, "_render", None)):
+        if callable(getattr(single, "_render", None)):  # every env renders through _render
             single.reset()
             start, renders = time.perf_counter(), 100
             for _ in range(renders):
