@@ -154,6 +154,7 @@ class Agent(nn.Module):
                         "opt/lr": torch.tensor(self.optimizer.param_groups[0]["lr"])})
         metrics = {name: float(value.detach()) for name, value in metrics.items()}
         metrics["opt/finite"] = float(bool(finite))
+        # Detached: the replay stores them as constants (the context latents of later slices).
         return metrics, post["stoch"].detach(), post["deter"].detach()
 
     # ---------------------------------------------------------------------------- acting

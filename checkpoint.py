@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from replay import atomic_write  # one atomic writer for checkpoints and replay chunks
+
 FORMAT = 1
 KEYS = ("format", "agent", "optimizer", "counters", "rng", "replay", "metrics_bytes", "config")
 
@@ -47,21 +49,6 @@ ADVICE = "move it away to start afresh in this folder, or use another --logdir"
 
 
 # ---------------------------------------------------------------------------------- files
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(handle)`` on ``path.tmp``, then flush, fsync and rename it over ``path``."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # a failed write leaves the old file and no temporary one
-        raise
-    os.replace(tmp, path)
-
-
 def save(path: Path, state: dict) -> None:
     """Write a checkpoint dict atomically (see ``atomic_write``)."""
     assert set(state) == set(KEYS), f"checkpoint keys {sorted(state)} != {sorted(KEYS)}"

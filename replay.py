@@ -139,7 +139,7 @@ class Replay:
             slots = self._slots(first, end)
             arrays = {name: store[slots].cpu().numpy() for name, store in self.data.items()
                       if name not in LATENT_FIELDS}  # each (n, num_envs, ...)
-            _atomic_write(self.directory / f"chunk-{first:012d}-{end:012d}.npz",
+            atomic_write(self.directory / f"chunk-{first:012d}-{end:012d}.npz",
                           lambda handle: np.savez_compressed(handle, **arrays))
             self.saved = end
 
@@ -154,7 +154,7 @@ class Replay:
         self.directory.mkdir(parents=True, exist_ok=True)
         slots = self._slots(self.added - self.size, self.added)
         for name in LATENT_FIELDS:
-            _atomic_write(self.directory / f"{prefix}-{name}.npy",
+            atomic_write(self.directory / f"{prefix}-{name}.npy",
                           lambda handle: _write_npy(handle, self.data[name], slots))
         return prefix
 
@@ -248,8 +248,13 @@ def _write_npy(handle, store: torch.Tensor, slots: torch.Tensor, rows: int = 409
         handle.write(store[slots[start:start + rows]].cpu().numpy().tobytes())
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(handle)`` on a temporary file, then flush, fsync and rename it to ``path``."""
+def atomic_write(path: Path, write) -> None:
+    """Call ``write(handle)`` on a temporary file, then flush, fsync and rename it to ``path``.
+
+    A crash leaves either the old file or the new one, never a torn file. Also used by
+    checkpoint.py (this module imports nothing of the project, so the helper lives here).
+    """
+    path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "wb") as handle:
