@@ -89,16 +89,31 @@ def records(logdir: Path) -> list:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
-def evals_after(logdir: Path, step: int) -> int:
-    try:
-        return sum(1 for r in records(logdir) if "eval/return" in r and r["step"] > step)
-    except json.JSONDecodeError:  # a line being written
-        return 0
-
-
 def checkpoint_step(logdir: Path) -> int:
     path = logdir / "checkpoint.pt"
     return checkpoint.load(path)["counters"]["step"] if path.exists() else -1
+
+
+class CheckpointWatch:
+    """How many checkpoints past frame ``step`` this logdir has seen, polled cheaply (a checkpoint is
+    renamed into place, so a new one is a new inode). Unlike metrics.jsonl, which may still hold
+    records a killed run wrote after its last checkpoint until the next run truncates it, only the
+    running process can write a checkpoint past ``step``; and it writes them inside the training
+    loop, where SIGINT/SIGTERM are handled."""
+
+    def __init__(self, logdir: Path, step: int):
+        self.path, self.step, self.seen, self.count = logdir / "checkpoint.pt", step, None, 0
+
+    def __call__(self) -> int:
+        try:
+            stat = self.path.stat()
+        except FileNotFoundError:
+            return self.count
+        if (stat.st_ino, stat.st_mtime_ns) != self.seen:
+            self.seen = (stat.st_ino, stat.st_mtime_ns)
+            if checkpoint.load(self.path)["counters"]["step"] > self.step:
+                self.count += 1
+        return self.count
 
 
 def strictly_increasing(values) -> bool:
@@ -133,8 +148,8 @@ def test_killed_and_stopped_run_resumes_to_completion_with_continuous_counters(t
     for _ in range(2):
         before = checkpoint_step(logdir)
         proc = start(args, log)
-        wanted = rng.randint(1, 2)
-        wait_until(lambda: evals_after(logdir, before) >= wanted, proc, log)
+        wanted, watch = rng.randint(1, 2), CheckpointWatch(logdir, before)
+        wait_until(lambda: watch() >= wanted, proc, log)
         time.sleep(rng.uniform(0.0, 0.4))
         proc.kill()
         proc.wait()
@@ -142,8 +157,8 @@ def test_killed_and_stopped_run_resumes_to_completion_with_continuous_counters(t
     # 3. SIGTERM and SIGINT: a checkpoint at the current frame, then exit 143 / 130.
     for signum, code in ((signal.SIGTERM, 143), (signal.SIGINT, 130)):
         before = checkpoint_step(logdir)
-        proc = start(args, log)
-        wait_until(lambda: evals_after(logdir, before) >= 1, proc, log)
+        proc, watch = start(args, log), CheckpointWatch(logdir, before)
+        wait_until(lambda: watch() >= 1, proc, log)
         time.sleep(rng.uniform(0.0, 0.3))
         proc.send_signal(signum)
         assert proc.wait(timeout=120) == code, log.read_text()[-3000:]
