@@ -29,14 +29,16 @@ class RMSNorm(nn.RMSNorm):
     r"""RMSNorm over the last dimension, y = x / √(mean(x²) + ε) · g, computed in float32.
 
     ε = 1e-4, g initialised to 1, no bias (SPEC §1). Under bf16 autocast the input is upcast so
-    that the fused kernel runs with the fp32 scale, and the output is cast back.
+    that the fused kernel runs with the fp32 scale, and the output is cast back; float64 inputs
+    (tests) stay float64.
     """
 
     def __init__(self, dim: int, eps: float = RMS_EPS):
         super().__init__(dim, eps=eps)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.rms_norm(x.float(), self.normalized_shape, self.weight, self.eps).to(x.dtype)
+        wide = x.float() if x.dtype in (torch.bfloat16, torch.float16) else x  # float64 stays float64
+        return F.rms_norm(wide, self.normalized_shape, self.weight.to(wide.dtype), self.eps).to(x.dtype)
 
 
 def init_(weight: torch.Tensor, fan_in: int, outscale: float = 1.0) -> torch.Tensor:
@@ -184,6 +186,49 @@ class Projector(nn.Module):
         return self.linear(feat)
 
 
+def _upsample_taps() -> torch.Tensor:
+    r"""A[a, p, d] = 1 where tap d (offset d − 2) of a 5-tap filter on a 2× nearest-upsampled
+    signal, at output phase a, reads the low-resolution sample at offset p − 1:
+    p = ⌊(a + d − 2) / 2⌋ + 1. Shape (2, 3, 5)."""
+    taps = torch.zeros(2, 3, 5)
+    for a in range(2):
+        for d in range(5):
+            taps[a, (a + d - 2) // 2 + 1, d] = 1.0
+    return taps
+
+
+def upsample_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    r"""conv5(nearest_upsample_2×(x)) computed at the low resolution, exactly (sub-pixel form).
+
+    Every output pixel (2i + a, 2j + b) of a 5×5 "same" convolution of the upsampled map reads
+    only the 3×3 low-resolution neighbourhood of (i, j), so the pair equals one 3×3 convolution
+    with 4·C_out channels, one per output phase (a, b):
+
+        W₃[(a, b, o), c, p, q] = Σ_{d, e} A[a, p, d] A[b, q, e] W₅[o, c, d, e]     (A: _upsample_taps)
+        y[n, 2i + a, 2j + b, o] = (W₃ ⋆ x)[n, i, j, (a, b, o)] + bias[o]
+
+    and the zero padding of 2 at the high resolution is the zero padding of 1 at the low one.
+    It does 36/100 of the multiply-adds of the upsample-then-convolve form and never builds the
+    upsampled map; the parameters are W₅ and their gradient flows through the fold.
+
+    Shapes: x (N, H, W, C_in) channels last, weight (C_out, C_in, 5, 5), bias (C_out,)
+    → (N, H, W, 2, 2, C_out): phase (a, b) of pixel (i, j) at [n, i, j, a, b]; a per-pixel
+    operation (RMSNorm over channels) can run on this layout before ``interleave_phases``.
+    """
+    num, height, width, _ = x.shape
+    cout = weight.shape[0]
+    folded = torch.einsum("apd,bqe,ocde->abocpq", taps.to(weight.dtype), taps.to(weight.dtype), weight)
+    folded = folded.reshape(4 * cout, *folded.shape[3:])  # (4·C_out, C_in, 3, 3), channels (a, b, o)
+    y = F.conv2d(x.permute(0, 3, 1, 2), folded, bias.repeat(4), padding=1)  # NCHW view of NHWC memory
+    return y.permute(0, 2, 3, 1).reshape(num, height, width, 2, 2, cout)
+
+
+def interleave_phases(y: torch.Tensor) -> torch.Tensor:
+    """(N, H, W, 2, 2, C) phases → the (N, 2H, 2W, C) image, pixel (2i + a, 2j + b) = y[:, i, j, a, b]."""
+    num, height, width, _, _, channels = y.shape
+    return y.permute(0, 1, 3, 2, 4, 5).reshape(num, 2 * height, 2 * width, channels)
+
+
 class ConvDecoder(nn.Module):
     r"""DreamerV3's image decoder, for the decoder baseline (``--rep-loss dreamer``, SPEC §12).
 
@@ -191,13 +236,16 @@ class ConvDecoder(nn.Module):
         3 × [nearest 2× upsample → conv5 → RMSNorm → SiLU]   channels depth·(4, 3, 2)
         nearest 2× upsample → conv5 → 3 channels → sigmoid   (64×64×3 in [0, 1])
 
-    The z path is one hidden layer of 2U followed by a linear map (our reading of "MLP 2U").
+    Each "upsample → conv5" is computed in its exact sub-pixel form (``upsample_conv``): the
+    same function and parameters (5×5 kernels) with 2.8× fewer multiply-adds. The z path is one
+    hidden layer of 2U followed by a linear map (our reading of "MLP 2U").
     Shapes: stoch (..., S·K), deter (..., D) → (..., H, W, 3).
     """
 
     def __init__(self, stoch_size: int, deter: int, blocks: int, units: int, depth: int = 16,
                  mults=(2, 3, 4, 4), kernel: int = 5, image_size: int = 64):
         super().__init__()
+        assert kernel == 5, "the sub-pixel form (upsample_conv) is written for 5×5 kernels"
         self.minres = image_size // 2 ** len(mults)  # 4 for 64×64
         channels = [depth * m for m in mults][::-1]  # 64, 64, 48, 32 at depth 16
         self.channels = channels[0]
@@ -213,17 +261,19 @@ class ConvDecoder(nn.Module):
             self.convs.append(conv)
             if cout != 3:
                 self.norms.append(RMSNorm(cout))
+        self.register_buffer("taps", _upsample_taps(), persistent=False)
 
     def forward(self, stoch: torch.Tensor, deter: torch.Tensor) -> torch.Tensor:
         lead = deter.shape[:-1]
         x = self.from_deter(deter.reshape(-1, deter.shape[-1])) + self.from_stoch(stoch.reshape(-1, stoch.shape[-1]))
         x = x.reshape(-1, self.minres, self.minres, self.channels)  # (N, 4, 4, C) channels last
-        x = F.silu(self.in_norm(x)).permute(0, 3, 1, 2)  # NCHW view of channels-last memory
+        x = F.silu(self.in_norm(x))
         for index, conv in enumerate(self.convs):
-            x = conv(F.interpolate(x, scale_factor=2, mode="nearest"))
+            y = upsample_conv(x, conv.weight, conv.bias, self.taps)  # (N, H, W, 2, 2, C')
             if index < len(self.norms):
-                x = F.silu(self.norms[index](x.permute(0, 2, 3, 1))).permute(0, 3, 1, 2)
-        image = torch.sigmoid(x.permute(0, 2, 3, 1))  # (N, H, W, 3)
+                y = F.silu(self.norms[index](y))  # per pixel, so before the interleave
+            x = interleave_phases(y)  # (N, 2H, 2W, C')
+        image = torch.sigmoid(x)  # (N, H, W, 3)
         return image.reshape(*lead, *image.shape[1:])
 
 

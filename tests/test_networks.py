@@ -160,3 +160,43 @@ def test_conv_encoder_matches_hand_written_stages():
         out = encoder(image)
     assert encoder.out_features == 64
     torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------ decoder
+@pytest.mark.parametrize("size", [(4, 4), (3, 5)])
+def test_upsample_conv_equals_nearest_upsample_then_conv5(size):
+    """The sub-pixel form is the same function as upsample → conv5 ("same" padding), values and
+    gradients (float64, so any difference is a bug, not rounding)."""
+    from networks import _upsample_taps, interleave_phases, upsample_conv
+    torch.manual_seed(0)
+    x = torch.randn(2, *size, 6, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(7, 6, 5, 5, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(7, dtype=torch.float64, requires_grad=True)
+    ours = interleave_phases(upsample_conv(x, weight, bias, _upsample_taps().double()))
+    upsampled = F.interpolate(x.permute(0, 3, 1, 2), scale_factor=2, mode="nearest")
+    reference = F.conv2d(upsampled, weight, bias, padding=2).permute(0, 2, 3, 1)
+    assert ours.shape == reference.shape == (2, 2 * size[0], 2 * size[1], 7)
+    torch.testing.assert_close(ours, reference, rtol=0, atol=1e-12)
+    cotangent = torch.randn_like(reference)
+    for a, b in zip(torch.autograd.grad((ours * cotangent).sum(), (x, weight, bias)),
+                    torch.autograd.grad((reference * cotangent).sum(), (x, weight, bias))):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-11)
+
+
+def test_conv_decoder_matches_hand_written_upsample_conv_stages():
+    """ConvDecoder against the DreamerV3 recipe written out: the input map, then 3 × [upsample →
+    conv5 → RMSNorm → SiLU] and upsample → conv5 → sigmoid (SPEC §12)."""
+    from networks import ConvDecoder
+    torch.manual_seed(0)
+    decoder = ConvDecoder(stoch_size=32, deter=64, blocks=8, units=16, depth=4, image_size=32).double()
+    for conv in decoder.convs:  # non-zero biases, so a misplaced bias would show
+        nn.init.normal_(conv.bias)
+    stoch, deter = torch.randn(3, 32, dtype=torch.float64), torch.randn(3, 64, dtype=torch.float64)
+    x = decoder.from_deter(deter) + decoder.from_stoch(stoch)
+    x = F.silu(rms_norm(x.reshape(3, 2, 2, 16), decoder.in_norm.weight)).permute(0, 3, 1, 2)
+    for index, conv in enumerate(decoder.convs):
+        x = F.conv2d(F.interpolate(x, scale_factor=2, mode="nearest"), conv.weight, conv.bias, padding=2)
+        if index < 3:
+            x = F.silu(rms_norm(x.permute(0, 2, 3, 1), decoder.norms[index].weight)).permute(0, 3, 1, 2)
+    reference = torch.sigmoid(x.permute(0, 2, 3, 1))
+    torch.testing.assert_close(decoder(stoch, deter), reference, rtol=0, atol=1e-12)
