@@ -164,17 +164,17 @@ def main(argv=None) -> dict:
     parser.add_argument("--fast-render", action="store_true")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the per-step modules (Agent.compile_steps); warm-up includes compilation")
-    parser.add_argument("--keep-freed-memory", action="store_true",
-                        help="apply train.keep_freed_memory (glibc keeps freed buffers) to compare allocators")
+    parser.add_argument("--no-keep-freed-memory", dest="keep_freed_memory", action="store_false",
+                        help="leave glibc's default (freed buffers returned to the kernel), to see what "
+                             "train.keep_freed_memory changes")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
     args = parser.parse_args(argv)
     device = train.resolve_device(args.device)
-    if device.type == "cpu" and args.keep_freed_memory:
-        train.keep_freed_memory()  # as train.py --keep-freed-memory does
+    kept = device.type == "cpu" and args.keep_freed_memory and train.keep_freed_memory()  # as train.py does
     cfg = train.Config(**train.SIZES[args.size])
     info = {"machine": platform.processor() or platform.machine(), "cpus": torch.get_num_threads(),
             "torch": torch.__version__, "device": str(device), "size": args.size,
-            "batch": [args.batch_size, args.batch_length]}
+            "batch": [args.batch_size, args.batch_length], "allocator": "glibc, freed memory kept" if kept else "default"}
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
     peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}

@@ -25,20 +25,55 @@ from distributions import symlog
 RMS_EPS = 1e-4  # SPEC §1: every RMSNorm uses eps = 1e-4
 
 
-class RMSNorm(nn.RMSNorm):
-    r"""RMSNorm over the last dimension, y = x / √(mean(x²) + ε) · g, computed in float32.
+class _RMSNormFunction(torch.autograd.Function):
+    r"""y = x · r · g with r = 1/√(mean(x²) + ε) over the last dimension, and its gradient
 
-    ε = 1e-4, g initialised to 1, no bias (SPEC §1). Under bf16 autocast the input is upcast so
-    that the fused kernel runs with the fp32 scale, and the output is cast back; float64 inputs
-    (tests) stay float64.
+        ∂L/∂g = Σ_rows ∂L/∂y ⊙ n,   n = x · r
+        ∂L/∂x = r · (d − n · mean(d ⊙ n)),   d = ∂L/∂y ⊙ g
+
+    written out so that the big tensors are touched a few times each: the statistics r and
+    mean(d ⊙ n) are accumulated in float32, the per-element tensors stay in x's dtype (bfloat16
+    under autocast: no float32 copy of an activation is ever made), and only x and r are saved.
+    The autograd of the composite ``F.rms_norm`` on CPU makes about twice the passes.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, eps):
+        width, acc = x.shape[-1], torch.promote_types(x.dtype, torch.float32)
+        sum_sq = torch.linalg.vector_norm(x, 2, dim=-1, keepdim=True, dtype=acc).square_()
+        rstd = torch.rsqrt(sum_sq.div_(width).add_(eps))  # (..., 1) float32 (float64 for float64)
+        ctx.save_for_backward(x, weight, rstd)
+        return (x * rstd.to(x.dtype)).mul_(weight.to(x.dtype))
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight, rstd = ctx.saved_tensors
+        width, dtype = x.shape[-1], x.dtype
+        acc = rstd.dtype
+        normed = x * rstd.to(dtype)  # n
+        grad_weight = None
+        if ctx.needs_input_grad[1]:
+            grad_weight = (grad * normed).reshape(-1, width).sum(0, dtype=acc).to(weight.dtype)
+        d = grad * weight.to(dtype)
+        proj = (d * normed).sum(-1, keepdim=True, dtype=acc).div_(width)  # mean(d ⊙ n)
+        grad_x = d.sub_(normed.mul_(proj.to(dtype))).mul_(rstd.to(dtype))
+        return grad_x, grad_weight, None
+
+
+class RMSNorm(nn.RMSNorm):
+    r"""RMSNorm over the last dimension, y = x / √(mean(x²) + ε) · g.
+
+    ε = 1e-4, g initialised to 1, no bias (SPEC §1). The mean of squares is accumulated in
+    float32 whatever the input dtype; the output has the input's dtype (bfloat16 under autocast,
+    float64 in tests). Forward and backward are written out (``_RMSNormFunction``): the same
+    function as ``torch.nn.functional.rms_norm``, in fewer passes over memory.
     """
 
     def __init__(self, dim: int, eps: float = RMS_EPS):
         super().__init__(dim, eps=eps)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        wide = x.float() if x.dtype in (torch.bfloat16, torch.float16) else x  # float64 stays float64
-        return F.rms_norm(wide, self.normalized_shape, self.weight.to(wide.dtype), self.eps).to(x.dtype)
+        return _RMSNormFunction.apply(x, self.weight, self.eps)
 
 
 def init_(weight: torch.Tensor, fan_in: int, outscale: float = 1.0) -> torch.Tensor:

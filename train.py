@@ -83,7 +83,7 @@ class Config:
     fast_render: bool = _field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     compile: bool | None = _field(None, "torch.compile the model (default: on for CUDA)")
     amp: bool | None = _field(None, "bf16 autocast for the update (default: on for CUDA)")
-    keep_freed_memory: bool = _field(False, "CPU: glibc keeps freed memory for reuse (experimental, unmeasured)")
+    keep_freed_memory: bool = _field(True, "CPU: glibc keeps freed buffers for the next update (~1.5x faster updates)")
     dry_run: bool = _field(False, "build everything, render one observation, run one update, exit")
     max_skips: int = _field(10, "stop after this many consecutive updates with a non-finite loss or gradient")
     # Model sizes: filled from the --size preset unless given explicitly.
@@ -186,12 +186,13 @@ def keep_freed_memory() -> bool:
     r"""Ask glibc to keep freed memory for reuse instead of returning it to the kernel.
 
     One update allocates and frees gigabytes of activations. By default glibc serves blocks
-    above a threshold with mmap and unmaps them on free, so every update page-faults the same
-    buffers in again (and the heap's trimming adds more of the same); the official code loses
-    20–30 % of its update time to this on a 2-core CPU, drifting over a session. With mmap off (M_MMAP_MAX = 0) and no
-    trimming (M_TRIM_THRESHOLD at its maximum) the freed buffers are reused by the next update.
-    A no-op where libc is not glibc. Returns whether the setting was applied. Opt-in
-    (``--keep-freed-memory``): its effect has not yet been measured on a quiet machine.
+    above a threshold (at most 32 MiB) with mmap and unmaps them on free, so every update
+    page-faults the same buffers in again, and trimming the heap does the same to the rest.
+    With mmap off (M_MMAP_MAX = 0) and no trimming (M_TRIM_THRESHOLD at its maximum) the freed
+    buffers are reused by the next update. On the 2-core CPU of the README's speed table this
+    takes the 12M update from about 8 s to about 5.4 s; the price is that the process keeps its
+    peak memory until it exits. On by default on CPU (``--no-keep-freed-memory`` turns it off);
+    a no-op where libc is not glibc. Returns whether the setting was applied.
     """
     import ctypes
     try:
