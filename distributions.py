@@ -47,18 +47,11 @@ def symexp_bins(num: int = 255, low: float = -20.0, high: float = 20.0) -> torch
     return bins.float()
 
 
-def twohot(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
-    r"""Two-hot encode targets x over sorted ``bins`` in raw value space (SPEC §4.3).
+def twohot_parts(x: torch.Tensor, bins: torch.Tensor):
+    r"""The two non-zero entries of ``twohot(x, bins)``: indices i, i + 1 and the upper weight.
 
-    With b_i ≤ x < b_{i+1}:  w_i = (b_{i+1} − x) / (b_{i+1} − b_i),  w_{i+1} = 1 − w_i,
-    all other weights 0, so Σ_k w_k = 1 and Σ_k w_k b_k = x for x inside [b_1, b_K].
-    A target outside the range puts all its mass on the nearest end bin.
-
-    Args:
-        x: (...) targets.
-        bins: (K,) sorted bin locations.
-    Returns:
-        (..., K) weights.
+    Returns below (...) int64, above (...) int64 and frac_above (...), with
+    twohot(x)_below = 1 − frac_above and twohot(x)_above = frac_above (NaN stays NaN in frac_above).
     """
     x = x.to(bins.dtype)
     num = bins.shape[0]
@@ -71,11 +64,29 @@ def twohot(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     # Fraction of the mass on the upper bin; 0 where both indices coincide (the end bins).
     frac_above = torch.where(span > 0, (x - low) / span.clamp_min(1e-30), torch.zeros_like(x))
     frac_above = frac_above.clamp(0.0, 1.0)
-    weights = F.one_hot(below, num).to(x.dtype) * (1.0 - frac_above).unsqueeze(-1)
-    weights = weights + F.one_hot(above, num).to(x.dtype) * frac_above.unsqueeze(-1)
     # A NaN target stays NaN (searchsorted would put it on the top bin and hide it from the
     # agent's non-finite-loss guard).
-    return weights.masked_fill(torch.isnan(x).unsqueeze(-1), float("nan"))
+    return below, above, frac_above.masked_fill(torch.isnan(x), float("nan"))
+
+
+def twohot(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+    r"""Two-hot encode targets x over sorted ``bins`` in raw value space (SPEC §4.3).
+
+    With b_i ≤ x < b_{i+1}:  w_i = (b_{i+1} − x) / (b_{i+1} − b_i),  w_{i+1} = 1 − w_i,
+    all other weights 0, so Σ_k w_k = 1 and Σ_k w_k b_k = x for x inside [b_1, b_K].
+    A target outside the range puts all its mass on the nearest end bin; a NaN target gives NaN.
+
+    Args:
+        x: (...) targets.
+        bins: (K,) sorted bin locations.
+    Returns:
+        (..., K) weights.
+    """
+    below, above, frac_above = twohot_parts(x, bins)
+    num = bins.shape[0]
+    weights = F.one_hot(below, num).to(frac_above.dtype) * (1.0 - frac_above).unsqueeze(-1)
+    weights = weights + F.one_hot(above, num).to(frac_above.dtype) * frac_above.unsqueeze(-1)
+    return weights.masked_fill(torch.isnan(frac_above).unsqueeze(-1), float("nan"))
 
 
 class TwoHot:
@@ -105,10 +116,17 @@ class TwoHot:
         return lower + upper + probs[..., mid] * self.bins[mid]
 
     def log_prob(self, target: torch.Tensor) -> torch.Tensor:
-        """(...) log-likelihood of raw-space targets (no symlog: the bins are already raw)."""
+        r"""(...) log-likelihood of raw-space targets (no symlog: the bins are already raw).
+
+        Σ_k twohot(y)_k log p_k has two non-zero terms, (1 − f) log p_i + f log p_{i+1}: they
+        are gathered rather than summed over all K bins of a dense two-hot tensor.
+        """
         if self._log_probs is None:
             self._log_probs = self.logits.log_softmax(-1)
-        return (twohot(target, self.bins) * self._log_probs).sum(-1)
+        below, above, frac_above = twohot_parts(target, self.bins)
+        log_below = self._log_probs.gather(-1, below.unsqueeze(-1)).squeeze(-1)
+        log_above = self._log_probs.gather(-1, above.unsqueeze(-1)).squeeze(-1)
+        return (1.0 - frac_above) * log_below + frac_above * log_above
 
 
 class OneHotCategorical:

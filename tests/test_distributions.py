@@ -119,6 +119,23 @@ def test_twohot_mean_and_log_prob_match_formula():
     torch.testing.assert_close(dist.log_prob(target).double(), expected, rtol=1e-5, atol=1e-5)
 
 
+def test_twohot_log_prob_equals_dense_sum_values_gradients_and_nan():
+    """The gathered log-likelihood is Σ_k twohot(y)_k log softmax(l)_k: values and logit
+    gradients agree, and a NaN target gives a NaN loss (the NaN guard relies on it)."""
+    torch.manual_seed(3)
+    bins = symexp_bins(255)
+    logits = (torch.randn(6, 4, 255) * 2).requires_grad_()
+    target = torch.randn(6, 4) * 50
+    target[0, 0], target[1, 1], target[2, 2] = 1e9, -1e9, bins[7]  # both ends and exactly on a bin
+    ours = TwoHot(logits, bins).log_prob(target)
+    dense = (twohot(target, bins) * logits.log_softmax(-1)).sum(-1)
+    torch.testing.assert_close(ours, dense)
+    cotangent = torch.randn_like(ours)
+    torch.testing.assert_close(torch.autograd.grad(ours, logits, cotangent)[0],
+                               torch.autograd.grad(dense, logits, cotangent)[0])
+    assert torch.isnan(TwoHot(logits, bins).log_prob(torch.tensor(float("nan")).expand(6, 4))).all()
+
+
 # ------------------------------------------------------------------------ OneHotCategorical
 def test_onehot_unimix_probs_logits_entropy_mode():
     torch.manual_seed(3)
