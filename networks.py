@@ -132,23 +132,24 @@ class BlockLinear(nn.Module):
     r"""Block-diagonal linear layer: G blocks, each its own (I/G → O/G) matrix (SPEC §1).
 
     y_g = x_g W_g for the g-th contiguous chunk x_g of the input, y = [y_1, …, y_G] + b.
-    Initialised with fan_in = I (the full width, as the official code does, not I/G).
+    Initialised with fan_in = I (the full width, as the official code does, not I/G), or with
+    ``fan_in`` where the layer is one part of a wider official layer (the block-GRU's input).
 
     Shapes: (..., I) → (..., O).
     """
 
-    def __init__(self, in_features: int, out_features: int, blocks: int):
+    def __init__(self, in_features: int, out_features: int, blocks: int, fan_in: int | None = None):
         super().__init__()
         assert in_features % blocks == 0 and out_features % blocks == 0
         self.blocks = blocks
         self.weight = nn.Parameter(torch.empty(blocks, in_features // blocks, out_features // blocks))
         self.bias = nn.Parameter(torch.zeros(out_features))
-        init_(self.weight, in_features)
+        init_(self.weight, fan_in or in_features)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]
         x = x.reshape(-1, self.blocks, self.weight.shape[1]).transpose(0, 1)  # (G, N, I/G)
-        y = torch.bmm(x, self.weight.to(x.dtype))  # (G, N, O/G)
+        y = torch.bmm(x, self.weight)  # (G, N, O/G); autocast casts the weight once per update
         return y.transpose(0, 1).reshape(*lead, -1) + self.bias.to(y.dtype)
 
 

@@ -20,7 +20,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from distributions import OneHotCategorical
-from networks import MLP, BlockLinear, RMSNorm, hidden_layer
+from networks import MLP, BlockLinear, RMSNorm, hidden_layer, init_
 
 
 class RSSM(nn.Module):
@@ -47,9 +47,14 @@ class RSSM(nn.Module):
         self.in_deter = hidden_layer(deter, hidden)
         self.in_stoch = hidden_layer(stoch * classes, hidden)
         self.in_action = hidden_layer(action_dim, hidden)
-        # Block-GRU (steps 3–5): block g sees [chunk_g(h), x0, x1, x2].
-        block_in = deter // blocks + 3 * hidden
-        self.gru_hidden = BlockLinear(blocks * block_in, deter, blocks)
+        # Block-GRU (steps 3–5): block g sees [chunk_g(h), u] with u = [x0, x1, x2]. Its weight
+        # W_g = [[A_g], [C_g]] splits into A_g on chunk_g(h) and C_g on u, which every block
+        # shares: the layer is BlockLinear_A(h) + u·[C_1 … C_G], the same function and parameter
+        # count as the official (G, D/G + 3H, D/G) weight, without building G copies of u.
+        fan_in = blocks * (deter // blocks + 3 * hidden)  # the official layer's input width
+        self.gru_deter = BlockLinear(deter, deter, blocks, fan_in=fan_in)  # A, and the bias
+        self.gru_input = nn.Linear(3 * hidden, deter, bias=False)  # [C_1 … C_G]
+        init_(self.gru_input.weight, fan_in)
         self.gru_norm = RMSNorm(deter)
         self.gru_out = BlockLinear(deter, 3 * deter, blocks)
         # Posterior q(z | h, e) with 1 hidden layer and prior p(z | h) with 2 (SPEC §3.2–3.3).
@@ -77,7 +82,7 @@ class RSSM(nn.Module):
 
             ã = a / sg(max(1, |a|))                              (soft clip to [−1, 1])
             u = [x0(h), x1(z), x2(ã)],  block g input [chunk_g(h), u]
-            y = SiLU(RMSNorm(BlockLinear(·)))
+            y = SiLU(RMSNorm(BlockLinear(h) + u C))     (the block layer, split; see __init__)
             reset, cand, update = BlockLinear(y) split per block
             r = σ(reset),  c̃ = tanh(r ⊙ cand),  μ = σ(update − 1)
             h_t = μ ⊙ c̃ + (1 − μ) ⊙ h_{t−1}
@@ -88,10 +93,8 @@ class RSSM(nn.Module):
         action = action / torch.clamp(action.abs(), min=1.0).detach()
         num, groups = deter.shape[0], self.blocks
         inputs = torch.cat([self.in_deter(deter), self.in_stoch(stoch.flatten(-2)),
-                            self.in_action(action)], -1)  # (N, 3H)
-        per_block = torch.cat([deter.reshape(num, groups, -1).to(inputs.dtype),
-                               inputs.unsqueeze(1).expand(num, groups, inputs.shape[-1])], -1)
-        y = F.silu(self.gru_norm(self.gru_hidden(per_block.reshape(num, -1))))  # (N, D)
+                            self.in_action(action)], -1)  # u, (N, 3H)
+        y = F.silu(self.gru_norm(self.gru_deter(deter) + self.gru_input(inputs)))  # (N, D)
         gates = self.gru_out(y).reshape(num, groups, 3, -1)  # block g → (reset, cand, update)
         reset, cand, update = (gates[:, :, i].reshape(num, -1) for i in range(3))  # (N, D) each
         reset = torch.sigmoid(reset)

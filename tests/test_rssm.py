@@ -94,7 +94,11 @@ def naive_core(rssm, stoch, deter, action):
                    hidden(rssm.in_action, clipped)], -1)
     groups, deter_size = rssm.blocks, rssm.deter
     chunk = deter_size // groups
-    w1, b1 = rssm.gru_hidden.weight, rssm.gru_hidden.bias
+    # The official (G, D/G + 3H, D/G) block weight, assembled from the split parameters.
+    dense = rssm.gru_input.weight.T  # (3H, D)
+    w1 = torch.stack([torch.cat([rssm.gru_deter.weight[g], dense[:, g * chunk:(g + 1) * chunk]], 0)
+                      for g in range(groups)])
+    b1 = rssm.gru_deter.bias
     ys = []
     for g in range(groups):
         block_in = torch.cat([deter[:, g * chunk:(g + 1) * chunk], u], -1)
@@ -237,3 +241,14 @@ def test_straight_through_gradient_reaches_the_posterior_net_through_stoch():
     # only the last stoch (not the KL logits): its gradient must pass the hard sample
     (out["stoch"][:, -1] * torch.randn(2, 4, 5)).sum().backward()
     assert rssm.posterior_net.net[-1].weight.grad.abs().sum() > 0
+
+
+def test_split_block_gru_input_layer_keeps_the_official_initialisation():
+    """Both parts of the split block layer are drawn as the official (G, D/G + 3H, D/G) weight
+    is: truncated normal with fan_in = G·(D/G + 3H), the full block layer's input width."""
+    torch.manual_seed(0)
+    rssm = RSSM(embed_size=64, action_dim=6, deter=2048, hidden=256, stoch=32, classes=16, blocks=8)
+    fan_in = 8 * (2048 // 8 + 3 * 256)
+    for weight in (rssm.gru_deter.weight, rssm.gru_input.weight):
+        assert weight.std().item() == pytest.approx(1 / fan_in ** 0.5, rel=0.02)
+    assert rssm.gru_deter.weight.numel() + rssm.gru_input.weight.numel() == 8 * (256 + 768) * 256
