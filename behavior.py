@@ -136,7 +136,9 @@ class ActorCritic(nn.Module):
 
     def policy(self, feat: torch.Tensor):
         """π(· | f): (..., F) → a distribution over (..., A)."""
-        out = self.actor(feat)
+        return self._policy_dist(self.actor(feat))
+
+    def _policy_dist(self, out: torch.Tensor):
         return OneHotCategorical(out, self.unimix) if self.discrete else BoundedNormal(out)
 
     def value(self, feat: torch.Tensor, slow: bool = False) -> TwoHot:
@@ -163,13 +165,17 @@ class ActorCritic(nn.Module):
             ret, weight (N, H).
         """
         rssm = world_model.rssm
-        feats, actions = [rssm.feature(stoch, deter)], []
-        for _ in range(self.horizon):
-            action = self.policy(feats[-1]).sample().to(deter.dtype)
+        num, flat = deter.shape[0], rssm.stoch * rssm.classes
+        # f_k = [flatten(z_k), h_k] is written straight into one (N, H+1, F) buffer.
+        feat = torch.empty(num, self.horizon + 1, rssm.feat_size, dtype=deter.dtype, device=deter.device)
+        actions = []
+        for k in range(self.horizon + 1):
+            feat[:, k, :flat], feat[:, k, flat:] = stoch.flatten(-2), deter
+            if k == self.horizon:
+                break
+            action = self.policy(feat[:, k]).sample().to(deter.dtype)
             stoch, deter = rssm.img_step(stoch, deter, action)
-            feats.append(rssm.feature(stoch, deter))
             actions.append(action)
-        feat = torch.stack(feats, 1)  # (N, H+1, F)
         reward = world_model.reward_dist(feat).mean()  # (N, H+1)
         cont = world_model.cont_prob(feat)  # (N, H+1), soft: never thresholded
         value = self.value(feat).mean()
@@ -190,16 +196,18 @@ class ActorCritic(nn.Module):
             losses dict (policy, value, repval) and metrics dict.
         """
         horizon = self.horizon
-        feat = traj["feat"][:, :horizon]  # (N, H, F) states 0 … H−1
+        # The heads read all H + 1 states and their outputs are cut to states 0 … H−1: slicing
+        # the (N, H+1, F) features instead would copy them for every head.
+        feat = traj["feat"]  # (N, H+1, F)
         weight, ret = traj["weight"], traj["ret"]  # (N, H)
         # Actor: REINFORCE on the stored (detached) actions; sg on the advantage.
-        policy = self.policy(feat)
+        policy = self._policy_dist(self.actor(feat)[:, :horizon])
         advantage = (ret - traj["value"][:, :horizon]) / scale  # (N, H)
         log_prob = policy.log_prob(traj["action"])  # (N, H)
         entropy = policy.entropy()  # (N, H)
         policy_loss = -(weight * (log_prob * advantage.detach() + self.entropy * entropy)).mean()
         # Critic on imagination: λ-return target plus the slow-critic regulariser.
-        value_dist = self.value(feat)
+        value_dist = TwoHot(self.critic(feat)[:, :horizon], self.bins)
         value_nll = -value_dist.log_prob(ret) - value_dist.log_prob(traj["slow_value"][:, :horizon])
         value_loss = (weight * value_nll).mean()
         # Replay value loss: bootstrap b_t = R_0 of the rollout that started at replay state t.

@@ -76,11 +76,11 @@ def count_flops(agent: Agent, replay: Replay, batch: int, length: int) -> dict:
     return {"total": counter.get_total_flops() / 1e9, "by_op": dict(sorted(by_op.items(), key=lambda kv: -kv[1]))}
 
 
-def matmul_peak(dtype: torch.dtype, device, size: int = 2048, reps: int = 10) -> float:
+def matmul_peak(dtype: torch.dtype, device, size: int = 2048, reps: int = 20) -> float:
     """GFLOP/s of a large square matmul: the machine's practical peak for this dtype."""
     a = torch.randn(size, size, device=device).to(dtype)
     b = torch.randn(size, size, device=device).to(dtype)
-    for _ in range(2):
+    for _ in range(5):
         a @ b
     times = []
     for _ in range(reps):
@@ -152,7 +152,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--batch-length", type=int, default=64)
     parser.add_argument("--reps", type=int, default=5, help="timed updates per agent and precision")
-    parser.add_argument("--warmup", type=int, default=2, help="untimed updates first")
+    parser.add_argument("--warmup", type=int, default=3,
+                        help="untimed updates first (the allocator settles over the first few)")
     parser.add_argument("--precisions", default="fp32,bf16", type=lambda s: s.split(","))
     parser.add_argument("--rep-losses", default="r2,dreamer", type=lambda s: s.split(","))
     parser.add_argument("--device", default="auto")
@@ -177,8 +178,13 @@ def main(argv=None) -> dict:
             "batch": [args.batch_size, args.batch_length], "allocator": "glibc, freed memory kept" if kept else "default"}
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
+    # The peak is measured before and after the updates and the higher figure kept: on a shared
+    # machine one measurement can land in a slow spell and flatter the update's fraction of it.
     peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
     updates = {} if args.no_updates else bench_updates(cfg, args, device)
+    peaks_after = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
+    info["matmul_peak_before_after"] = {name: [peaks[name], peaks_after[name]] for name in peaks}
+    peaks = {name: max(peaks[name], peaks_after[name]) for name in peaks}
     result = {"info": info, "matmul_peak_gflops": peaks, "updates": updates}
     if not args.no_env:
         result["collection"] = bench_collection(args)
