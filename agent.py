@@ -90,7 +90,14 @@ class Agent(nn.Module):
         r"""torch.compile the per-step pieces: they run many small elementwise kernels that
         inductor fuses (the block-GRU gates, RMSNorm + SiLU, the heads). The RSSM loop itself
         stays in Python, so compilation takes about a minute instead of many. Same mathematics.
+
+        The MLP heads share one ``forward`` whose guards differ per instance and per input shape
+        (acting, imagination, replay batch; with and without grad), more variants than dynamo's
+        default limit of 8 per function, past which it silently runs eagerly; the limit is
+        raised so every variant is compiled once.
         """
+        import torch._dynamo
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         rssm = self.world_model.rssm
         for name in ("core", "posterior_logits", "prior_logits"):
             setattr(rssm, name, torch.compile(getattr(rssm, name)))
