@@ -117,32 +117,48 @@ def bench_updates(cfg, args, device) -> dict:
 
 
 def bench_collection(args) -> dict:
-    """Frames/s of VectorEnv with random actions for each env count, and of the bare renderer."""
+    """Steps/s of VectorEnv with random actions for each env count, against the bare renderer.
+
+    The bare renderer is one env's ``_render`` called in a loop (no physics, no wrappers). The
+    measurements alternate within each round, as the update timings do, because a shared
+    machine's speed drifts by more than the overheads being measured; medians are reported.
+    ``envsN_vs_bare`` is N envs' steps/s over the bare renderer's rate times the cores they can
+    use, min(N, CPUs): 1.0 means collection costs nothing beyond rendering.
+    """
+    import os
+
     import envs
     out = {}
+    kwargs = dict(obs="pixels", action_repeat=2, fast_render=args.fast_render)
+    rng = np.random.default_rng(0)
     for task in args.env_tasks:
-        kwargs = dict(obs="pixels", action_repeat=2, fast_render=args.fast_render)
         single = envs.make_env(task, 0, **kwargs)
-        if callable(getattr(single, "_render", None)):  # every env renders through _render
-            single.reset()
-            start, renders = time.perf_counter(), 100
-            for _ in range(renders):
-                single._render()
-            out[f"{task}/bare_render_fps"] = renders / (time.perf_counter() - start)
-        single.close()
-        for num in args.env_counts:
-            vec = envs.VectorEnv(task, 0, num, **kwargs)
+        single.reset()
+        vecs = {num: envs.VectorEnv(task, 0, num, **kwargs) for num in args.env_counts}
+        for vec in vecs.values():
             vec.reset()
-            rng = np.random.default_rng(0)
-            steps = args.env_steps
+        rates = {"bare": [], **{num: [] for num in vecs}}
+        for _ in range(args.env_rounds):
             start = time.perf_counter()
-            for _ in range(steps):
-                vec.step(rng.uniform(-1, 1, (num, vec.action_dim)).astype(np.float32))
-            seconds = time.perf_counter() - start
+            for _ in range(args.env_steps // 2):
+                single._render()  # every env renders through _render
+            rates["bare"].append(args.env_steps // 2 / (time.perf_counter() - start))
+            for num, vec in vecs.items():
+                start = time.perf_counter()
+                for _ in range(args.env_steps):
+                    vec.step(rng.uniform(-1, 1, (num, vec.action_dim)).astype(np.float32))
+                rates[num].append(args.env_steps * num / (time.perf_counter() - start))
+        single.close()
+        for vec in vecs.values():
             vec.close()
-            # Renders/s (one render per agent step) and frames/s (action repeat included).
-            out[f"{task}/envs{num}_steps_per_s"] = steps * num / seconds
-            out[f"{task}/envs{num}_frames_per_s"] = 2 * steps * num / seconds
+        bare = statistics.median(rates["bare"])
+        out[f"{task}/bare_render_fps"] = bare
+        for num in vecs:
+            steps = statistics.median(rates[num])
+            # One render per agent step; frames count the action repeat (2), as training does.
+            out[f"{task}/envs{num}_steps_per_s"] = steps
+            out[f"{task}/envs{num}_frames_per_s"] = 2 * steps
+            out[f"{task}/envs{num}_vs_bare"] = steps / (bare * min(num, os.cpu_count() or 1))
     return out
 
 
@@ -161,7 +177,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-updates", action="store_true", help="skip the update benchmark (collection only)")
     parser.add_argument("--env-tasks", default="walker_walk", type=lambda s: s.split(","))
     parser.add_argument("--env-counts", default="1,2", type=lambda s: [int(x) for x in s.split(",")])
-    parser.add_argument("--env-steps", type=int, default=200)
+    parser.add_argument("--env-steps", type=int, default=200, help="agent steps per env count and round")
+    parser.add_argument("--env-rounds", type=int, default=3, help="alternating collection rounds")
     parser.add_argument("--fast-render", action="store_true")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the per-step modules (Agent.compile_steps); warm-up includes compilation")

@@ -551,7 +551,7 @@ class DMCEnv:
         else:
             state_dim = sum(int(np.prod(s.shape)) for s in self._env.observation_spec().values())
             self.obs_space = {"state": ((state_dim,), np.dtype(np.float32))}
-        self._rendered_once = False
+        self._camera_view = None  # built at the first render
         self._steps = 0
         self._done = True
 
@@ -561,17 +561,21 @@ class DMCEnv:
         return self._env.physics
 
     def _render(self) -> np.ndarray:
-        """Render the current physics state as (H, W, 3) uint8."""
-        if not self._rendered_once:
+        """Render the current physics state as (H, W, 3) uint8.
+
+        The same image as ``physics.render(H, W, camera_id)``, which builds and frees a camera
+        and its scene (about 1 ms here) on every call: this env keeps one for its lifetime.
+        """
+        if self._camera_view is None:
             _check_renderer()
+            from dm_control.mujoco import Camera
             try:
-                image = self._env.physics.render(self._height, self._width,
-                                                 camera_id=self._camera)
+                self._camera_view = Camera(self._env.physics, self._height, self._width, self._camera)
+                return self._camera_view.render()
             except Exception as exc:  # backend failures surface here, at the first render
+                self._camera_view = None
                 raise _render_error(exc) from exc
-            self._rendered_once = True
-            return image
-        return self._env.physics.render(self._height, self._width, camera_id=self._camera)
+        return self._camera_view.render()
 
     def _observation(self, time_step, reward: float, is_first: bool) -> dict:
         """Assemble the observation dict from a dm_env TimeStep."""
@@ -613,6 +617,9 @@ class DMCEnv:
     def close(self) -> None:
         """Release the physics and its rendering context."""
         try:
+            if self._camera_view is not None:
+                self._camera_view._scene.free()  # as physics.render does after each call
+                self._camera_view = None
             self._env.close()
         except Exception:  # dm_control may already have freed the context at exit
             pass

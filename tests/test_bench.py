@@ -21,4 +21,6 @@ def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
     assert "faster than the decoder baseline (fp32)" in printed
     assert result["matmul_peak_gflops"]["fp32"] > 0
     assert result["collection"]["synthetic_dot/envs1_frames_per_s"] > 0
+    assert result["collection"]["synthetic_dot/envs1_vs_bare"] > 0
+    assert set(result["info"]["matmul_peak_before_after"]) == {"fp32", "bf16"}
     assert json.loads(out.read_text())["updates"].keys() == result["updates"].keys()

@@ -194,6 +194,17 @@ def test_dmc_cameras():
     assert all(envs.make_env(name, 0)._camera == 0 for name in envs.TASKS["dmc_subtle"])
 
 
+def test_kept_camera_renders_what_physics_render_does():
+    """The env's one long-lived camera gives, step after step and across a reset, the image
+    that dm_control's ``physics.render`` (a fresh camera per call) gives."""
+    env = envs.make_env("quadruped_walk", 0)  # camera 2: the camera id must carry over
+    rng = np.random.default_rng(0)
+    for index in range(5):
+        obs = env.reset() if index in (0, 4) else env.step(rng.uniform(-1, 1, env.action_dim))
+        assert np.array_equal(obs["image"], env.physics.render(64, 64, camera_id=2)), index
+    env.close()
+
+
 def test_same_seed_gives_same_first_frame():
     """Same seed → same first frame for DMC and Meta-World; a different seed differs."""
     for task in ("walker_walk", "mw_reach"):
