@@ -122,11 +122,10 @@ def bench_collection(args) -> dict:
     The bare renderer is one env's ``_render`` called in a loop (no physics, no wrappers). The
     measurements alternate within each round, as the update timings do, because a shared
     machine's speed drifts by more than the overheads being measured; medians are reported.
-    ``envsN_vs_bare`` is N envs' steps/s over the bare renderer's rate times the cores they can
-    use, min(N, CPUs): 1.0 means collection costs nothing beyond rendering.
+    ``envsN_vs_bare`` is N envs' steps/s over the bare renderer's renders/s: for one env, 1.0
+    means collection costs nothing beyond rendering. (With Mesa's llvmpipe one render already
+    spreads over every core, so N envs on a small CPU are not N times faster.)
     """
-    import os
-
     import envs
     out = {}
     kwargs = dict(obs="pixels", action_repeat=2, fast_render=args.fast_render)
@@ -158,7 +157,7 @@ def bench_collection(args) -> dict:
             # One render per agent step; frames count the action repeat (2), as training does.
             out[f"{task}/envs{num}_steps_per_s"] = steps
             out[f"{task}/envs{num}_frames_per_s"] = 2 * steps
-            out[f"{task}/envs{num}_vs_bare"] = steps / (bare * min(num, os.cpu_count() or 1))
+            out[f"{task}/envs{num}_vs_bare"] = steps / bare
     return out
 
 
@@ -187,6 +186,13 @@ def main(argv=None) -> dict:
                              "train.keep_freed_memory changes")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
     args = parser.parse_args(argv)
+    if not args.no_env:  # a typo in a task name should fail now, not after minutes of updates
+        import envs
+        for task in args.env_tasks:
+            try:
+                envs.check_task(task)
+            except ValueError as exc:
+                parser.error(str(exc))
     device = train.resolve_device(args.device)
     kept = device.type == "cpu" and args.keep_freed_memory and train.keep_freed_memory()  # as train.py does
     cfg = train.Config(**train.SIZES[args.size])
