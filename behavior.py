@@ -166,8 +166,13 @@ class ActorCritic(nn.Module):
         """
         rssm = world_model.rssm
         num, flat = deter.shape[0], rssm.stoch * rssm.classes
-        # f_k = [flatten(z_k), h_k] is written straight into one (N, H+1, F) buffer.
-        feat = torch.empty(num, self.horizon + 1, rssm.feat_size, dtype=deter.dtype, device=deter.device)
+        # f_k = [flatten(z_k), h_k] is written straight into one (N, H+1, F) buffer. Under autocast
+        # it holds the autocast dtype: every reader starts with a linear layer, which would cast
+        # its input to that dtype anyway, so the values are the same and the ~6 casts of the
+        # whole buffer (one per head) are saved. The recurrent state itself stays float32.
+        device_type = deter.device.type
+        dtype = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else deter.dtype
+        feat = torch.empty(num, self.horizon + 1, rssm.feat_size, dtype=dtype, device=deter.device)
         actions = []
         for k in range(self.horizon + 1):
             feat[:, k, :flat], feat[:, k, flat:] = stoch.flatten(-2), deter
