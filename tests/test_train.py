@@ -40,6 +40,15 @@ def test_size_preset_then_explicit_flags():
         cfg.steps = 5  # frozen
 
 
+def test_keep_freed_memory_is_on_by_default_and_applies_on_glibc():
+    """The glibc setting of the README's allocator note: on unless --no-keep-freed-memory."""
+    import platform
+    assert train.parse_args([]).keep_freed_memory is True
+    assert train.parse_args(["--no-keep-freed-memory"]).keep_freed_memory is False
+    if platform.libc_ver()[0] == "glibc":
+        assert train.keep_freed_memory() is True  # mallopt accepted both settings
+
+
 def dataclasses_frozen_error():
     import dataclasses
     return dataclasses.FrozenInstanceError
