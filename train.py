@@ -83,6 +83,8 @@ class Config:
     fast_render: bool = _field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     compile: bool | None = _field(None, "torch.compile the model (default: on for CUDA)")
     amp: bool | None = _field(None, "bf16 autocast for the update (default: on for CUDA)")
+    replay_on_device: bool = _field(True, "keep the replay on the training device (GPU memory on CUDA); "
+                                    "--no-replay-on-device keeps it in host memory and copies each batch")
     keep_freed_memory: bool = _field(True, "CPU: glibc keeps freed buffers for the next update (~1.5x faster updates)")
     dry_run: bool = _field(False, "build everything, render one observation, run one update, exit")
     max_skips: int = _field(10, "stop after this many consecutive updates with a non-finite loss or gradient")
@@ -424,8 +426,10 @@ def main(cfg: Config) -> dict:
         agent = build_agent(cfg, train_envs.obs_space, train_envs.action_dim, device)
         report_model(cfg, agent)
         spec = replay_spec(train_envs.obs_space, train_envs.action_dim, cfg)
-        check_replay_memory(cfg, spec, device)
-        replay = Replay(cfg.replay_capacity, cfg.envs, spec, device=device, seed=cfg.seed, directory=logdir / "replay")
+        replay_device = device if cfg.replay_on_device else torch.device("cpu")
+        check_replay_memory(cfg, spec, replay_device)
+        replay = Replay(cfg.replay_capacity, cfg.envs, spec, device=replay_device, seed=cfg.seed,
+                        directory=logdir / "replay")
         if saved:
             for warning in checkpoint.restore(saved, agent, replay, logdir / "checkpoint.pt"):
                 print(f"warning: {warning}", file=sys.stderr)
@@ -487,8 +491,9 @@ def train(cfg: Config, agent, replay, train_envs, eval_envs, obs: dict, progress
                 p.updates_due += new_frames / frames_per_update
                 while p.updates_due >= 1:
                     sample = replay.sample(cfg.batch_size, cfg.batch_length)
+                    batch = {name: value.to(device, non_blocking=True) for name, value in sample.items()}
                     log_now = p.step >= p.next_log
-                    metrics, stoch, deter = agent.update(sample, with_rank=log_now)
+                    metrics, stoch, deter = agent.update(batch, with_rank=log_now)
                     p.updates_due -= 1
                     if metrics["opt/finite"]:
                         replay.write_latents(sample, stoch, deter)

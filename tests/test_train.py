@@ -108,7 +108,8 @@ def small_config(logdir, **overrides):
 
 
 def test_short_run_writes_config_metrics_and_checkpoint(tmp_path):
-    cfg = small_config(tmp_path)
+    # Replay in host memory: the path a CUDA run takes with --no-replay-on-device (batches copied).
+    cfg = small_config(tmp_path, replay_on_device=False)
     result = train.main(cfg)
     assert json.loads((tmp_path / "config.json").read_text())["task"] == "synthetic_dot"
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
