@@ -225,7 +225,7 @@ def main(argv=None) -> dict:
             result[f"speedup_r2_over_dreamer/{key}"] = ratio
             print(f"R2-Dreamer is {ratio:.2f}x faster than the decoder baseline ({key})")
     for name, value in result.get("collection", {}).items():
-        print(f"collection {name}: {value:.1f}")
+        print(f"collection {name}: {value:.2f}" if name.endswith("_vs_bare") else f"collection {name}: {value:.1f}")
     with open(args.json, "w") as handle:
         json.dump(result, handle, indent=2)
     print(f"wrote {args.json}")
