@@ -161,7 +161,8 @@ class ActorCritic(nn.Module):
         Args:
             stoch, deter: (N, S, K), (N, D) start states (posteriors of the replay batch).
         Returns:
-            dict feat (N, H+1, F), action (N, H, A), value, slow_value (N, H+1),
+            dict feat (N, H+1, F) (in the autocast dtype under autocast), action (N, H, A),
+            value, slow_value (N, H+1),
             ret, weight (N, H).
         """
         rssm = world_model.rssm

@@ -85,7 +85,7 @@ class Config:
     amp: bool | None = _field(None, "bf16 autocast for the update (default: on for CUDA)")
     replay_on_device: bool = _field(True, "keep the replay on the training device (GPU memory on CUDA); "
                                     "--no-replay-on-device keeps it in host memory and copies each batch")
-    keep_freed_memory: bool = _field(True, "CPU: glibc keeps freed buffers for the next update (~1.5x faster updates)")
+    keep_freed_memory: bool = _field(True, "CPU: glibc keeps freed buffers for the next update (~1.3x faster updates here)")
     dry_run: bool = _field(False, "build everything, render one observation, run one update, exit")
     max_skips: int = _field(10, "stop after this many consecutive updates with a non-finite loss or gradient")
     # Model sizes: filled from the --size preset unless given explicitly.
