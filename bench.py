@@ -137,11 +137,12 @@ def bench_collection(args) -> dict:
         for vec in vecs.values():
             vec.reset()
         rates = {"bare": [], **{num: [] for num in vecs}}
+        renders = max(1, args.env_steps // 2)  # rendering alone is quicker: half as many suffice
         for _ in range(args.env_rounds):
             start = time.perf_counter()
-            for _ in range(args.env_steps // 2):
+            for _ in range(renders):
                 single._render()  # every env renders through _render
-            rates["bare"].append(args.env_steps // 2 / (time.perf_counter() - start))
+            rates["bare"].append(renders / (time.perf_counter() - start))
             for num, vec in vecs.items():
                 start = time.perf_counter()
                 for _ in range(args.env_steps):
@@ -154,9 +155,9 @@ def bench_collection(args) -> dict:
         out[f"{task}/bare_render_fps"] = bare
         for num in vecs:
             steps = statistics.median(rates[num])
-            # One render per agent step; frames count the action repeat (2), as training does.
+            # One render per agent step; frames count the action repeat, as training does.
             out[f"{task}/envs{num}_steps_per_s"] = steps
-            out[f"{task}/envs{num}_frames_per_s"] = 2 * steps
+            out[f"{task}/envs{num}_frames_per_s"] = kwargs["action_repeat"] * steps
             out[f"{task}/envs{num}_vs_bare"] = steps / bare
     return out
 

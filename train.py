@@ -192,8 +192,8 @@ def keep_freed_memory() -> bool:
     page-faults the same buffers in again, and trimming the heap does the same to the rest.
     With mmap off (M_MMAP_MAX = 0) and no trimming (M_TRIM_THRESHOLD at its maximum) the freed
     buffers are reused by the next update. On the 2-core CPU of the README's speed table this
-    takes the 12M update from about 8 s to about 5.4 s; the price is that the process keeps its
-    peak memory until it exits. On by default on CPU (``--no-keep-freed-memory`` turns it off);
+    took the 12M fp32 update from 6.8–8.8 s to 5.4–6.7 s; the price is that the process keeps
+    its peak memory until it exits. On by default on CPU (``--no-keep-freed-memory`` turns it off);
     a no-op where libc is not glibc. Returns whether the setting was applied.
     """
     import ctypes
