@@ -99,6 +99,7 @@ class Agent(nn.Module):
         import torch._dynamo
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         rssm = self.world_model.rssm
+        rssm.batch_loop_grads = False  # the weight tape is Python state that dynamo can't trace
         for name in ("core", "posterior_logits", "prior_logits"):
             setattr(rssm, name, torch.compile(getattr(rssm, name)))
         for module in (self.world_model.encoder, self.world_model.reward, self.world_model.cont,

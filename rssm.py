@@ -20,7 +20,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from distributions import OneHotCategorical
-from networks import MLP, BlockLinear, RMSNorm, hidden_layer, init_
+from networks import MLP, BlockLinear, Linear, RMSNorm, hidden_layer, init_, loop_weight_grads
 
 
 class RSSM(nn.Module):
@@ -53,13 +53,21 @@ class RSSM(nn.Module):
         # count as the official (G, D/G + 3H, D/G) weight, without building G copies of u.
         fan_in = blocks * (deter // blocks + 3 * hidden)  # the official layer's input width
         self.gru_deter = BlockLinear(deter, deter, blocks, fan_in=fan_in)  # A, and the bias
-        self.gru_input = nn.Linear(3 * hidden, deter, bias=False)  # [C_1 … C_G]
+        self.gru_input = Linear(3 * hidden, deter, bias=False)  # [C_1 … C_G]
         init_(self.gru_input.weight, fan_in)
         self.gru_norm = RMSNorm(deter)
         self.gru_out = BlockLinear(deter, 3 * deter, blocks)
         # Posterior q(z | h, e) with 1 hidden layer and prior p(z | h) with 2 (SPEC §3.2–3.3).
         self.posterior_net = MLP(deter + embed_size, hidden, 1, stoch * classes)
         self.prior_net = MLP(deter, hidden, 2, stoch * classes)
+        # The posterior loop batches its layers' weight gradients (``observe``); off for
+        # torch.compile, which traces the plain layers (``Agent.compile_steps``).
+        self.batch_loop_grads = True
+
+    def loop_layers(self) -> list[nn.Module]:
+        """The layers that the filtering step applies at every time step."""
+        return [self.in_deter, self.in_stoch, self.in_action, self.gru_deter, self.gru_input,
+                self.gru_out, self.posterior_net]
 
     # ----------------------------------------------------------------------------- state
     def initial(self, batch: int, device=None, dtype=torch.float32):
@@ -155,11 +163,13 @@ class RSSM(nn.Module):
             dict of stoch (B, T, S, K), deter (B, T, D), post_logits and prior_logits (B, T, S, K).
         """
         stochs, deters, logits = [], [], []
-        for t in range(embed.shape[1]):
-            stoch, deter, logit = self.obs_step(stoch, deter, prev_action[:, t], embed[:, t], is_first[:, t])
-            stochs.append(stoch)
-            deters.append(deter)
-            logits.append(logit)
+        # Each layer's weight gradient summed over the T steps in one matmul (networks.WeightTape).
+        with loop_weight_grads(*self.loop_layers(), enabled=self.batch_loop_grads):
+            for t in range(embed.shape[1]):
+                stoch, deter, logit = self.obs_step(stoch, deter, prev_action[:, t], embed[:, t], is_first[:, t])
+                stochs.append(stoch)
+                deters.append(deter)
+                logits.append(logit)
         deter = torch.stack(deters, 1)  # (B, T, D)
         return {
             "stoch": torch.stack(stochs, 1),  # (B, T, S, K)
