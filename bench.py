@@ -119,7 +119,8 @@ def bench_updates(cfg, args, device) -> dict:
 def bench_collection(args) -> dict:
     """Steps/s of VectorEnv with random actions for each env count, against the bare renderer.
 
-    The bare renderer is one env's ``_render`` called in a loop (no physics, no wrappers). The
+    The bare renderer is one env's ``_render`` timed alone (no physics, no wrappers), on states
+    reached by stepping that env with random actions between the timed renders. The
     measurements alternate within each round, as the update timings do, because a shared
     machine's speed drifts by more than the overheads being measured; medians are reported.
     ``envsN_vs_bare`` is N envs' steps/s over the bare renderer's renders/s: for one env, 1.0
@@ -137,12 +138,19 @@ def bench_collection(args) -> dict:
         for vec in vecs.values():
             vec.reset()
         rates = {"bare": [], **{num: [] for num in vecs}}
-        renders = max(1, args.env_steps // 2)  # rendering alone is quicker: half as many suffice
+        renders = max(1, args.env_steps // 2)  # each also costs an untimed step: half as many
         for _ in range(args.env_rounds):
-            start = time.perf_counter()
+            elapsed = 0.0
             for _ in range(renders):
+                # Untimed step first: the render cost depends on the scene (a fallen walker
+                # fills the frame differently from the start pose), so the bare renderer draws
+                # the same kind of states that stepping visits.
+                if single.step(rng.uniform(-1, 1, single.action_dim).astype(np.float32))["is_last"]:
+                    single.reset()
+                start = time.perf_counter()
                 single._render()  # every env renders through _render
-            rates["bare"].append(renders / (time.perf_counter() - start))
+                elapsed += time.perf_counter() - start
+            rates["bare"].append(renders / elapsed)
             for num, vec in vecs.items():
                 start = time.perf_counter()
                 for _ in range(args.env_steps):

@@ -4,6 +4,10 @@ r"""Network building blocks of R2-Dreamer (paper §2, SPEC §1–2, §4.3–4.4,
 * ``MLP`` — hidden layers Linear → RMSNorm(eps 1e-4) → SiLU, then an optional output Linear
   whose weight is multiplied by ``outscale`` after init (reward/critic 0, actor 0.01).
 * ``BlockLinear`` — G independent (I/G → O/G) matrices, the block-GRU's layers (SPEC §1).
+* ``loop_weight_grads`` / ``WeightTape`` — speed only: inside a Python loop that applies the
+  same ``Linear``/``BlockLinear`` layers at every step (the RSSM's posterior loop), each layer's
+  weight gradient Σ_t x_tᵀ g_t is formed by one matmul after the loop's backward instead of T
+  small ones. Same gradients; outside the block the layers are plain ``nn.Linear`` and friends.
 * ``ConvEncoder`` — 4 × [conv5 → maxpool2 → RMSNorm → SiLU] on 64×64 images → E = 1024.
 * ``MLPEncoder`` — symlog then 3 hidden layers, for ``--obs state``.
 * ``Projector`` — the bias-free linear map F → E of the R2 loss (SPEC §4.2).

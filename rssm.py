@@ -152,7 +152,10 @@ class RSSM(nn.Module):
         r"""Run the posterior over a sequence from a start state (SPEC §3.5, §8).
 
         The prior logits are computed afterwards, in one batch, from every posterior h_t:
-        they are needed only for the KL.
+        they are needed only for the KL. The loop's layers sum their weight gradients over
+        the T steps in one matmul each (``networks.loop_weight_grads``; the same gradients,
+        about 0.15–0.2 s less backward per 12M update on a 2-core CPU), unless
+        ``batch_loop_grads`` is False.
 
         Args:
             embed: (B, T, E) encoder outputs.
