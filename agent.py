@@ -158,9 +158,11 @@ class Agent(nn.Module):
         metrics = {f"loss/{name}": value for name, value in losses.items()}
         metrics.update({f"wm/{k}": v for k, v in wm_metrics.items()})
         metrics.update({f"ac/{k}": v for k, v in ac_metrics.items()})
-        metrics.update({"loss/total": total, "opt/grad_norm": grad_norms.square().sum().sqrt(),
-                        "opt/lr": torch.tensor(self.optimizer.param_groups[0]["lr"])})
-        metrics = {name: float(value.detach()) for name, value in metrics.items()}
+        metrics.update({"loss/total": total, "opt/grad_norm": grad_norms.square().sum().sqrt()})
+        # One device-to-host copy for all of them (a float() each would wait on the GPU ~25 times).
+        values = torch.stack([value.detach().float().reshape(()) for value in metrics.values()]).tolist()
+        metrics = dict(zip(metrics, values))
+        metrics["opt/lr"] = float(self.optimizer.param_groups[0]["lr"])
         metrics["opt/finite"] = float(bool(finite))
         # Detached: the replay stores them as constants (the context latents of later slices).
         return metrics, post["stoch"].detach(), post["deter"].detach()
