@@ -121,8 +121,10 @@ def bench_collection(args) -> dict:
 
     The bare renderer is one env's ``_render`` timed alone (no physics, no wrappers), on states
     reached by stepping that env with random actions between the timed renders. The
-    measurements alternate within each round, as the update timings do, because a shared
-    machine's speed drifts by more than the overheads being measured; medians are reported.
+    measurements alternate in blocks of ``--env-block`` steps (0.1 s or so each), because a
+    shared machine's speed drifts by more than the overheads being measured; the medians over
+    the blocks are reported. (Rounds of hundreds of steps gave walker's one env 0.82–0.89 of
+    the bare renderer where 5-step blocks gave 0.93–1.00 on the same machine.)
     ``envsN_vs_bare`` is N envs' steps/s over the bare renderer's renders/s: for one env, 1.0
     means collection costs nothing beyond rendering. (With Mesa's llvmpipe one render already
     spreads over every core, so N envs on a small CPU are not N times faster.)
@@ -138,10 +140,10 @@ def bench_collection(args) -> dict:
         for vec in vecs.values():
             vec.reset()
         rates = {"bare": [], **{num: [] for num in vecs}}
-        renders = max(1, args.env_steps // 2)  # each also costs an untimed step: half as many
-        for _ in range(args.env_rounds):
+        block = max(1, min(args.env_block, args.env_steps))
+        for _ in range(max(1, args.env_steps // block)):
             elapsed = 0.0
-            for _ in range(renders):
+            for _ in range(block):
                 # Untimed step first: the render cost depends on the scene (a fallen walker
                 # fills the frame differently from the start pose), so the bare renderer draws
                 # the same kind of states that stepping visits.
@@ -150,12 +152,12 @@ def bench_collection(args) -> dict:
                 start = time.perf_counter()
                 single._render()  # every env renders through _render
                 elapsed += time.perf_counter() - start
-            rates["bare"].append(renders / elapsed)
+            rates["bare"].append(block / elapsed)
             for num, vec in vecs.items():
                 start = time.perf_counter()
-                for _ in range(args.env_steps):
+                for _ in range(block):
                     vec.step(rng.uniform(-1, 1, (num, vec.action_dim)).astype(np.float32))
-                rates[num].append(args.env_steps * num / (time.perf_counter() - start))
+                rates[num].append(block * num / (time.perf_counter() - start))
         single.close()
         for vec in vecs.values():
             vec.close()
@@ -186,7 +188,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--env-tasks", default="walker_walk", type=lambda s: s.split(","))
     parser.add_argument("--env-counts", default="1,2", type=lambda s: [int(x) for x in s.split(",")])
     parser.add_argument("--env-steps", type=int, default=200, help="agent steps per env count and round")
-    parser.add_argument("--env-rounds", type=int, default=3, help="alternating collection rounds")
+    parser.add_argument("--env-block", type=int, default=5,
+                        help="agent steps per alternating block of the collection timing")
     parser.add_argument("--fast-render", action="store_true")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the per-step modules (Agent.compile_steps); warm-up includes compilation")
