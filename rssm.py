@@ -20,7 +20,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from distributions import OneHotCategorical
-from networks import MLP, BlockLinear, Linear, RMSNorm, hidden_layer, init_, loop_weight_grads
+from networks import MLP, BlockLinear, Linear, RMSNorm, hidden_layer, init_
+from weight_tape import loop_weight_grads
 
 
 class RSSM(nn.Module):
@@ -153,7 +154,7 @@ class RSSM(nn.Module):
 
         The prior logits are computed afterwards, in one batch, from every posterior h_t:
         they are needed only for the KL. The loop's layers sum their weight gradients over
-        the T steps in one matmul each (``networks.loop_weight_grads``; the same gradients,
+        the T steps in one matmul each (``weight_tape.loop_weight_grads``; the same gradients,
         about 0.15–0.2 s less backward per 12M update on a 2-core CPU), unless
         ``batch_loop_grads`` is False.
 
@@ -166,7 +167,7 @@ class RSSM(nn.Module):
             dict of stoch (B, T, S, K), deter (B, T, D), post_logits and prior_logits (B, T, S, K).
         """
         stochs, deters, logits = [], [], []
-        # Each layer's weight gradient summed over the T steps in one matmul (networks.WeightTape).
+        # Each layer's weight gradient summed over the T steps in one matmul (weight_tape.py).
         with loop_weight_grads(*self.loop_layers(), enabled=self.batch_loop_grads):
             for t in range(embed.shape[1]):
                 stoch, deter, logit = self.obs_step(stoch, deter, prev_action[:, t], embed[:, t], is_first[:, t])

@@ -1,0 +1,136 @@
+r"""Batched weight gradients for a layer applied at every step of a Python loop (speed only).
+
+A layer used at each of T steps of a recurrence, y_t = x_t W, has the weight gradient
+
+    ∂L/∂W = Σ_t x_tᵀ g_t = Xᵀ G,   g_t = ∂L/∂y_t,
+
+which autograd forms term by term: T matmuls over the N rows of one step (16 in the RSSM's
+posterior loop), each writing a full-size gradient that is then added to the running sum. At
+small N that traffic costs more than the arithmetic. ``loop_weight_grads`` records (x_t, g_t)
+during the backward pass instead and forms Xᵀ G in one matmul over all T·N rows. The values
+and gradients are those of plain autograd (up to the order of float sums); only the speed
+changes. The layer protocol is small: a layer with a ``tape`` attribute routes its matmul
+through ``tape.matmul`` while the attribute is set (``networks.Linear``, ``networks.BlockLinear``).
+
+    with loop_weight_grads(layer_a, layer_b):
+        for t in range(T):
+            h = step(h, x[t])          # uses layer_a and layer_b
+    loss(h).backward()                 # each weight's gradient: one matmul
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class _LoopWeight(torch.autograd.Function):
+    """Identity on the weight; its backward hands autograd the tape's summed gradient."""
+
+    @staticmethod
+    def forward(ctx, weight, tape):
+        ctx.tape = tape
+        ctx.set_materialize_grads(False)
+        return weight.view_as(weight)
+
+    @staticmethod
+    def backward(ctx, _):  # the steps send nothing here: they recorded (x_t, g_t) instead
+        return ctx.tape.weight_grad(), None
+
+
+class _TapedMatmul(torch.autograd.Function):
+    """y = x Wᵀ + b (dense W: O × I) or y_g = x_g W_g (blocks W: G × I × O, no bias). Its
+    backward returns ∂L/∂x and ∂L/∂b and, instead of ∂L/∂W, records (x, ∂L/∂y) on the tape."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, tape):
+        ctx.save_for_backward(x, weight)
+        ctx.tape = tape
+        return F.linear(x, weight, bias) if weight.dim() == 2 else torch.bmm(x, weight)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        if ctx.needs_input_grad[1]:
+            ctx.tape.record(x, grad)
+        grad_x = grad_bias = None
+        if ctx.needs_input_grad[0]:
+            grad_x = grad @ weight if weight.dim() == 2 else torch.bmm(grad, weight.transpose(1, 2))
+        if ctx.needs_input_grad[2]:
+            grad_bias = grad.reshape(-1, grad.shape[-1]).sum(0)
+        return grad_x, None, grad_bias, None
+
+
+class WeightTape:
+    r"""A layer's weight gradient over all steps of a loop, as one matmul (speed only).
+
+    A layer applied at each of T steps of a recurrence, y_t = x_t W, has the weight gradient
+
+        ∂L/∂W = Σ_t x_tᵀ g_t = Xᵀ G,   X = [x_1; …; x_T] (T·N, I),  G = [g_1; …; g_T] (T·N, O),
+
+    with g_t = ∂L/∂y_t. Autograd computes each term at its own step: a matmul over only N rows
+    (16 in the posterior loop) that writes a whole I × O gradient and adds it to the running
+    sum, so the backward pass streams T full copies of every weight through memory. The tape
+    records (x_t, g_t) as each step's backward runs and computes Xᵀ G once at the end. The order
+    is autograd's own: the weight enters the loop through one ``_LoopWeight`` node that every
+    step's matmul reads, and autograd runs a node's backward only after all of its consumers'.
+    The sum is the same; only the rounding differs (one matmul instead of T partial sums).
+
+    Shapes: weight (O, I) for a dense layer, x (..., I) → (..., O); or (G, I, O) for G blocks,
+    x (G, N, I) → (G, N, O). The weight is given in the compute dtype.
+    """
+
+    def __init__(self, weight: torch.Tensor):
+        self.inputs, self.grads = [], []
+        self.weight = _LoopWeight.apply(weight, self)
+
+    def matmul(self, x: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """x Wᵀ + b (dense; b optional) or x_g W_g (blocks)."""
+        dtype = self.weight.dtype
+        bias = None if bias is None else bias.to(dtype)
+        return _TapedMatmul.apply(x.to(dtype), self.weight, bias, self)
+
+    def record(self, x: torch.Tensor, grad: torch.Tensor):
+        self.inputs.append(x)
+        self.grads.append(grad)
+
+    def weight_grad(self) -> torch.Tensor | None:
+        if not self.inputs:
+            return None
+        inputs, grads = self.inputs, self.grads
+        self.inputs, self.grads = [], []
+        if self.weight.dim() == 2:  # Gᵀ X: (O, T·N) @ (T·N, I)
+            x = torch.cat([x.reshape(-1, x.shape[-1]) for x in inputs])
+            grad = torch.cat([g.reshape(-1, g.shape[-1]) for g in grads])
+            return grad.t() @ x
+        x, grad = torch.cat(inputs, 1), torch.cat(grads, 1)  # (G, T·N, I), (G, T·N, O)
+        return torch.bmm(x.transpose(1, 2), grad)  # (G, I, O)
+
+
+@contextlib.contextmanager
+def loop_weight_grads(*modules: nn.Module, enabled: bool = True):
+    r"""Inside the block, every layer in ``modules`` that takes a tape (a ``tape`` attribute:
+    ``networks.Linear`` and ``networks.BlockLinear``) sums its weight gradient over all of its
+    calls in one matmul (``WeightTape``): wrap a Python loop that applies the same layers at
+    each step. Same values and gradients (up to rounding); outside the
+    block the layers are ordinary. Does nothing without grad mode or with ``enabled=False``
+    (``torch.compile`` traces the plain layers: the tape is Python state written in backward).
+
+    Under autocast each weight is cast once, on entry, to the autocast dtype.
+    """
+    layers = [m for module in modules for m in module.modules() if hasattr(type(m), "tape")]
+    if not (enabled and torch.is_grad_enabled() and layers):
+        yield
+        return
+    device = layers[0].weight.device.type
+    dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else None
+    for layer in layers:
+        layer.tape = WeightTape(layer.weight.to(dtype or layer.weight.dtype))
+    try:
+        yield
+    finally:
+        for layer in layers:
+            layer.tape = None
