@@ -187,7 +187,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-updates", action="store_true", help="skip the update benchmark (collection only)")
     parser.add_argument("--env-tasks", default="walker_walk", type=lambda s: s.split(","))
     parser.add_argument("--env-counts", default="1,2", type=lambda s: [int(x) for x in s.split(",")])
-    parser.add_argument("--env-steps", type=int, default=200, help="agent steps per env count and round")
+    parser.add_argument("--env-steps", type=int, default=200, help="timed agent steps per env count")
     parser.add_argument("--env-block", type=int, default=5,
                         help="agent steps per alternating block of the collection timing")
     parser.add_argument("--fast-render", action="store_true")

@@ -156,6 +156,8 @@ class BlockLinear(nn.Module):
     Shapes: (..., I) → (..., O).
     """
 
+    tape = None  # a weight_tape.WeightTape while a loop runs (see Linear)
+
     def __init__(self, in_features: int, out_features: int, blocks: int, fan_in: int | None = None):
         super().__init__()
         assert in_features % blocks == 0 and out_features % blocks == 0
@@ -163,8 +165,6 @@ class BlockLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(blocks, in_features // blocks, out_features // blocks))
         self.bias = nn.Parameter(torch.zeros(out_features))
         init_(self.weight, fan_in or in_features)
-
-    tape = None  # a weight_tape.WeightTape while a loop runs (see Linear)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]
