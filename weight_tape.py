@@ -115,9 +115,9 @@ def loop_weight_grads(*modules: nn.Module, enabled: bool = True):
     r"""Inside the block, every layer in ``modules`` that takes a tape (a ``tape`` attribute:
     ``networks.Linear`` and ``networks.BlockLinear``) sums its weight gradient over all of its
     calls in one matmul (``WeightTape``): wrap a Python loop that applies the same layers at
-    each step. Same values and gradients (up to rounding); outside the
-    block the layers are ordinary. Does nothing without grad mode or with ``enabled=False``
-    (``torch.compile`` traces the plain layers: the tape is Python state written in backward).
+    each step. Same values and gradients (up to rounding); outside the block the layers are
+    ordinary. Does nothing without grad mode or with ``enabled=False`` (``torch.compile``
+    should trace the plain layers: the tape is Python state written during the backward pass).
 
     Under autocast each weight is cast once, on entry, to the autocast dtype.
     """
