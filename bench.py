@@ -205,7 +205,10 @@ def main(argv=None) -> dict:
                 envs.check_task(task)
             except ValueError as exc:
                 parser.error(str(exc))
-    device = train.resolve_device(args.device)
+    try:
+        device = train.resolve_device(args.device)
+    except train.ConfigError as exc:
+        parser.error(str(exc))
     kept = device.type == "cpu" and args.keep_freed_memory and train.keep_freed_memory()  # as train.py does
     cfg = train.Config(**train.SIZES[args.size])
     info = {"machine": platform.processor() or platform.machine(), "cpus": torch.get_num_threads(),

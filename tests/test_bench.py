@@ -2,6 +2,9 @@
 
 import json
 
+import pytest
+import torch
+
 import bench
 
 
@@ -24,3 +27,18 @@ def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
     assert result["collection"]["synthetic_dot/envs1_vs_bare"] > 0
     assert set(result["info"]["matmul_peak_before_after"]) == {"fp32", "bf16"}
     assert json.loads(out.read_text())["updates"].keys() == result["updates"].keys()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env-tasks", "walker_wlak"], "walker_wlak"),
+    (["--device", "cuda"], "no GPU is visible"),
+])
+def test_bench_bad_input_is_one_error_line_before_any_work(argv, message, capsys, monkeypatch):
+    if "cuda" in argv and torch.cuda.is_available():
+        pytest.skip("the premise is a machine without a GPU")
+    monkeypatch.setattr(bench, "matmul_peak", lambda *a, **k: pytest.fail("started measuring"))
+    with pytest.raises(SystemExit) as exit_info:
+        bench.main(["--size", "debug", *argv])
+    assert exit_info.value.code == 2
+    error_lines = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+    assert len(error_lines) == 1 and message in error_lines[0]
