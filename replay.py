@@ -140,7 +140,7 @@ class Replay:
             arrays = {name: store[slots].cpu().numpy() for name, store in self.data.items()
                       if name not in LATENT_FIELDS}  # each (n, num_envs, ...)
             atomic_write(self.directory / f"chunk-{first:012d}-{end:012d}.npz",
-                          lambda handle: np.savez_compressed(handle, **arrays))
+                         lambda handle: np.savez_compressed(handle, **arrays))
             self.saved = end
 
     def save_latents(self) -> str:
@@ -155,7 +155,7 @@ class Replay:
         slots = self._slots(self.added - self.size, self.added)
         for name in LATENT_FIELDS:
             atomic_write(self.directory / f"{prefix}-{name}.npy",
-                          lambda handle: _write_npy(handle, self.data[name], slots))
+                         lambda handle: _write_npy(handle, self.data[name], slots))
         return prefix
 
     def load(self, state: dict, latents: str | None) -> list[str]:
