@@ -291,7 +291,8 @@ def interleave_phases(y: torch.Tensor) -> torch.Tensor:
 class ConvDecoder(nn.Module):
     r"""DreamerV3's image decoder, for the decoder baseline (``--rep-loss dreamer``, SPEC §12).
 
-        x = SiLU(RMSNorm(BlockLinear_G(h) + MLP_{2U}(z)))  reshaped to a 4×4×C map, C = 4·depth
+        x = SiLU(RMSNorm(BlockLinear_G(h) + MLP_{2U}(z)))  as a 4×4×C map, C = 4·depth, where
+            block g of the h path fills channels g·C/G … (g+1)·C/G − 1 at all 16 positions
         3 × [nearest 2× upsample → conv5 → RMSNorm → SiLU]   channels depth·(4, 3, 2)
         nearest 2× upsample → conv5 → 3 channels → sigmoid   (64×64×3 in [0, 1])
 
@@ -324,8 +325,12 @@ class ConvDecoder(nn.Module):
 
     def forward(self, stoch: torch.Tensor, deter: torch.Tensor) -> torch.Tensor:
         lead = deter.shape[:-1]
-        x = self.from_deter(deter.reshape(-1, deter.shape[-1])) + self.from_stoch(stoch.reshape(-1, stoch.shape[-1]))
-        x = x.reshape(-1, self.minres, self.minres, self.channels)  # (N, 4, 4, C) channels last
+        res, channels, groups = self.minres, self.channels, self.from_deter.blocks
+        # Block g (fed by chunk g of h) writes C/G channels at every one of the 4×4 positions.
+        from_deter = self.from_deter(deter.reshape(-1, deter.shape[-1]))  # (N, G·4·4·C/G)
+        from_deter = from_deter.reshape(-1, groups, res, res, channels // groups).permute(0, 2, 3, 1, 4)
+        from_stoch = self.from_stoch(stoch.reshape(-1, stoch.shape[-1])).reshape(-1, res, res, channels)
+        x = from_deter.reshape(-1, res, res, channels) + from_stoch  # (N, 4, 4, C) channels last
         x = F.silu(self.in_norm(x))
         for index, conv in enumerate(self.convs):
             y = upsample_conv(x, conv.weight, conv.bias, self.taps)  # (N, H, W, 2, 2, C')

@@ -20,7 +20,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from distributions import OneHotCategorical
-from networks import MLP, BlockLinear, Linear, RMSNorm, hidden_layer, init_
+from networks import MLP, BlockLinear, RMSNorm, hidden_layer
 from weight_tape import loop_weight_grads
 
 
@@ -48,14 +48,9 @@ class RSSM(nn.Module):
         self.in_deter = hidden_layer(deter, hidden)
         self.in_stoch = hidden_layer(stoch * classes, hidden)
         self.in_action = hidden_layer(action_dim, hidden)
-        # Block-GRU (steps 3–5): block g sees [chunk_g(h), u] with u = [x0, x1, x2]. Its weight
-        # W_g = [[A_g], [C_g]] splits into A_g on chunk_g(h) and C_g on u, which every block
-        # shares: the layer is BlockLinear_A(h) + u·[C_1 … C_G], the same function and parameter
-        # count as the official (G, D/G + 3H, D/G) weight, without building G copies of u.
-        fan_in = blocks * (deter // blocks + 3 * hidden)  # the official layer's input width
-        self.gru_deter = BlockLinear(deter, deter, blocks, fan_in=fan_in)  # A, and the bias
-        self.gru_input = Linear(3 * hidden, deter, bias=False)  # [C_1 … C_G]
-        init_(self.gru_input.weight, fan_in)
+        # Block-GRU (steps 3–5): block g reads [chunk_g(h), u] with u = [x0, x1, x2], through one
+        # (G, D/G + 3H, D/G) weight, initialised with fan_in = G·(D/G + 3H) (the official layer).
+        self.gru_in = BlockLinear(deter + blocks * 3 * hidden, deter, blocks)
         self.gru_norm = RMSNorm(deter)
         self.gru_out = BlockLinear(deter, 3 * deter, blocks)
         # Posterior q(z | h, e) with 1 hidden layer and prior p(z | h) with 2 (SPEC §3.2–3.3).
@@ -67,8 +62,7 @@ class RSSM(nn.Module):
 
     def loop_layers(self) -> list[nn.Module]:
         """The layers that the filtering step applies at every time step."""
-        return [self.in_deter, self.in_stoch, self.in_action, self.gru_deter, self.gru_input,
-                self.gru_out, self.posterior_net]
+        return [self.in_deter, self.in_stoch, self.in_action, self.gru_in, self.gru_out, self.posterior_net]
 
     # ----------------------------------------------------------------------------- state
     def initial(self, batch: int, device=None, dtype=torch.float32):
@@ -91,7 +85,7 @@ class RSSM(nn.Module):
 
             ã = a / sg(max(1, |a|))                              (soft clip to [−1, 1])
             u = [x0(h), x1(z), x2(ã)],  block g input [chunk_g(h), u]
-            y = SiLU(RMSNorm(BlockLinear(h) + u C))     (the block layer, split; see __init__)
+            y = SiLU(RMSNorm(BlockLinear([chunk_g(h), u] for every block g)))
             reset, cand, update = BlockLinear(y) split per block
             r = σ(reset),  c̃ = tanh(r ⊙ cand),  μ = σ(update − 1)
             h_t = μ ⊙ c̃ + (1 − μ) ⊙ h_{t−1}
@@ -103,7 +97,9 @@ class RSSM(nn.Module):
         num, groups = deter.shape[0], self.blocks
         inputs = torch.cat([self.in_deter(deter), self.in_stoch(stoch.flatten(-2)),
                             self.in_action(action)], -1)  # u, (N, 3H)
-        y = F.silu(self.gru_norm(self.gru_deter(deter) + self.gru_input(inputs)))  # (N, D)
+        blocks_in = torch.cat([deter.reshape(num, groups, -1).to(inputs.dtype),
+                               inputs.unsqueeze(1).expand(num, groups, inputs.shape[-1])], -1)  # (N, G, D/G + 3H)
+        y = F.silu(self.gru_norm(self.gru_in(blocks_in.reshape(num, -1))))  # (N, D)
         gates = self.gru_out(y).reshape(num, groups, 3, -1)  # block g → (reset, cand, update)
         reset, cand, update = (gates[:, :, i].reshape(num, -1) for i in range(3))  # (N, D) each
         reset = torch.sigmoid(reset)

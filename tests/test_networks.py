@@ -183,6 +183,41 @@ def test_upsample_conv_equals_nearest_upsample_then_conv5(size):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-11)
 
 
+def decoder_input_map(decoder, stoch, deter):
+    """The decoder's first (N, r, r, C) map, built position by position with a loop over the
+    blocks of the h path: block g reads chunk g of h and its output, read as (r, r, C/G),
+    fills channels g·C/G … (g+1)·C/G − 1 at every position (the official layout)."""
+    groups, res, channels = decoder.from_deter.blocks, decoder.minres, decoder.channels
+    per_block = channels // groups
+    chunk = deter.shape[-1] // groups
+    weight, bias = decoder.from_deter.weight, decoder.from_deter.bias  # (G, D/G, r·r·C/G), (G·r·r·C/G,)
+    stoch_path = decoder.from_stoch(stoch)  # (N, r·r·C), read in (r, r, C) order
+    out = torch.zeros(deter.shape[0], res, res, channels, dtype=deter.dtype)
+    for g in range(groups):
+        block = deter[:, g * chunk:(g + 1) * chunk] @ weight[g] + bias[g * weight.shape[2]:(g + 1) * weight.shape[2]]
+        for i in range(res):
+            for j in range(res):
+                for c in range(per_block):
+                    channel = g * per_block + c
+                    out[:, i, j, channel] = (block[:, (i * res + j) * per_block + c]
+                                             + stoch_path[:, (i * res + j) * channels + channel])
+    return out
+
+
+def test_conv_decoder_first_map_follows_the_official_block_layout():
+    """Each block of the h path writes C/G channels at all r×r positions (not all C channels of
+    a few positions): the decoder's map before its first norm equals the written-out loop."""
+    from networks import ConvDecoder
+    torch.manual_seed(1)
+    decoder = ConvDecoder(stoch_size=12, deter=32, blocks=4, units=8, depth=4, image_size=32).double()
+    nn.init.normal_(decoder.from_deter.bias)
+    captured = {}
+    decoder.in_norm.register_forward_hook(lambda module, args, out: captured.setdefault("map", args[0]))
+    stoch, deter = torch.randn(5, 12, dtype=torch.float64), torch.randn(5, 32, dtype=torch.float64)
+    decoder(stoch, deter)
+    torch.testing.assert_close(captured["map"], decoder_input_map(decoder, stoch, deter), rtol=0, atol=1e-12)
+
+
 def test_conv_decoder_matches_hand_written_upsample_conv_stages():
     """ConvDecoder against the DreamerV3 recipe written out: the input map, then 3 × [upsample →
     conv5 → RMSNorm → SiLU] and upsample → conv5 → sigmoid (SPEC §12)."""
@@ -192,8 +227,8 @@ def test_conv_decoder_matches_hand_written_upsample_conv_stages():
     for conv in decoder.convs:  # non-zero biases, so a misplaced bias would show
         nn.init.normal_(conv.bias)
     stoch, deter = torch.randn(3, 32, dtype=torch.float64), torch.randn(3, 64, dtype=torch.float64)
-    x = decoder.from_deter(deter) + decoder.from_stoch(stoch)
-    x = F.silu(rms_norm(x.reshape(3, 2, 2, 16), decoder.in_norm.weight)).permute(0, 3, 1, 2)
+    x = decoder_input_map(decoder, stoch, deter)
+    x = F.silu(rms_norm(x, decoder.in_norm.weight)).permute(0, 3, 1, 2)
     for index, conv in enumerate(decoder.convs):
         x = F.conv2d(F.interpolate(x, scale_factor=2, mode="nearest"), conv.weight, conv.bias, padding=2)
         if index < 3:

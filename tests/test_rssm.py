@@ -94,11 +94,7 @@ def naive_core(rssm, stoch, deter, action):
                    hidden(rssm.in_action, clipped)], -1)
     groups, deter_size = rssm.blocks, rssm.deter
     chunk = deter_size // groups
-    # The official (G, D/G + 3H, D/G) block weight, assembled from the split parameters.
-    dense = rssm.gru_input.weight.T  # (3H, D)
-    w1 = torch.stack([torch.cat([rssm.gru_deter.weight[g], dense[:, g * chunk:(g + 1) * chunk]], 0)
-                      for g in range(groups)])
-    b1 = rssm.gru_deter.bias
+    w1, b1 = rssm.gru_in.weight, rssm.gru_in.bias  # the official (G, D/G + 3H, D/G) block weight
     ys = []
     for g in range(groups):
         block_in = torch.cat([deter[:, g * chunk:(g + 1) * chunk], u], -1)
@@ -243,15 +239,15 @@ def test_straight_through_gradient_reaches_the_posterior_net_through_stoch():
     assert rssm.posterior_net.net[-1].weight.grad.abs().sum() > 0
 
 
-def test_split_block_gru_input_layer_keeps_the_official_initialisation():
-    """Both parts of the split block layer are drawn as the official (G, D/G + 3H, D/G) weight
-    is: truncated normal with fan_in = G·(D/G + 3H), the full block layer's input width."""
+def test_block_gru_input_layer_is_the_official_single_tensor():
+    """The block-GRU's input layer is one (G, D/G + 3H, D/G) weight (so that AGC clips it by the
+    norm of that whole tensor, and official checkpoints map one to one), drawn as a truncated
+    normal with fan_in = G·(D/G + 3H), the full block layer's input width."""
     torch.manual_seed(0)
     rssm = RSSM(embed_size=64, action_dim=6, deter=2048, hidden=256, stoch=32, classes=16, blocks=8)
     fan_in = 8 * (2048 // 8 + 3 * 256)
-    for weight in (rssm.gru_deter.weight, rssm.gru_input.weight):
-        assert weight.std().item() == pytest.approx(1 / fan_in ** 0.5, rel=0.02)
-    assert rssm.gru_deter.weight.numel() + rssm.gru_input.weight.numel() == 8 * (256 + 768) * 256
+    assert rssm.gru_in.weight.shape == (8, 2048 // 8 + 3 * 256, 2048 // 8)
+    assert rssm.gru_in.weight.std().item() == pytest.approx(1 / fan_in ** 0.5, rel=0.02)
 
 
 def test_observe_batched_weight_gradients_equal_per_step_autograd():
@@ -285,5 +281,20 @@ def test_observe_batched_weight_gradients_equal_per_step_autograd():
         torch.testing.assert_close(out_taped[name], out_plain[name], rtol=0, atol=1e-12)
     for a, b in zip(taped, plain):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
-    weights = [rssm.gru_deter.weight, rssm.gru_input.weight, rssm.gru_out.weight, rssm.in_stoch[0].weight]
+    weights = [rssm.gru_in.weight, rssm.gru_out.weight, rssm.in_stoch[0].weight]
     assert all(w.grad.abs().sum() > 0 for w in weights)
+
+
+def test_agc_clips_the_block_gru_input_layer_by_the_norm_of_the_whole_official_tensor():
+    """AGC's clip factor for the block-GRU input layer is max(1, ‖g‖ / (0.3 · max(‖W‖, 1e-3)))
+    with both norms over the one (G, D/G + 3H, D/G) tensor, written out here."""
+    from optim import clip_grad_agc_
+    torch.manual_seed(0)
+    rssm = small_rssm(5)
+    weight = rssm.gru_in.weight
+    weight.grad = torch.randn_like(weight) * 10.0  # large enough to be clipped
+    grad = weight.grad.clone()
+    factor = max(1.0, grad.flatten().norm().item() / (0.3 * max(weight.detach().flatten().norm().item(), 1e-3)))
+    assert factor > 1.0
+    clip_grad_agc_([weight], 0.3)
+    torch.testing.assert_close(weight.grad, grad / factor, rtol=1e-6, atol=0)
