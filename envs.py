@@ -400,42 +400,71 @@ def _apply_fast_render(model) -> None:
 # DeepMind Control Suite (SPEC §10.1) and DMC-Subtle (SPEC §10.2)
 # --------------------------------------------------------------------------------------------
 
-# name -> (domain, task, {geom: radius}, {tendon: width}, {task attribute: value}).
-# Geometry is shrunk on the compiled model after loading, so masses and inertias stay those of
-# DMC (editing the XML would, e.g., make the density-defined ball 12³ times lighter) and every
-# task function that reads a size from the model sees the new one. Reacher and finger write the
-# target size into the model at each episode start from a task attribute, so that attribute is
-# changed instead (it also sets their reward / success tolerance).
-SUBTLE_SIZES: dict[str, tuple[str, str, dict, dict, dict]] = {
-    "ball_in_cup_catch_subtle": ("ball_in_cup", "catch",
-                                 {"ball": 0.025 / 12}, {"string": 0.003 / 12}, {}),
-    "cartpole_swingup_subtle": ("cartpole", "swingup", {"pole_1": 0.045 / 20}, {}, {}),
-    "finger_turn_subtle": ("finger", "turn_hard", {}, {}, {"_target_radius": 0.03 / 2}),
-    "point_mass_subtle": ("point_mass", "easy",
-                          {"target": 0.015 / 6, "pointmass": 0.01 / 6}, {}, {}),
-    "reacher_subtle": ("reacher", "hard", {}, {}, {"_target_size": 0.015 / 3}),
+# name -> (domain, dm_control task, XML edits, task attribute edits); paper §4, DMC-Subtle.
+# An XML edit is (XPath of the element, attribute, new value). The edited XML is compiled afresh,
+# so where MuJoCo derives mass and inertia from the geometry they follow the new sizes (the
+# density-defined ball becomes 12³ times lighter; the pole keeps its 0.1 kg, but its inertia
+# shrinks), as in the paper's runs. Reacher and finger write the target size into the model at
+# each episode start from a task attribute, so that attribute is changed instead (it also sets
+# their reward / success tolerance).
+SUBTLE_TASKS: dict[str, tuple[str, str, tuple, dict]] = {
+    "ball_in_cup_catch_subtle": ("ball_in_cup", "catch", (
+        (".//geom[@name='ball']", "size", 0.025 / 12),  # ball radius 0.025 -> 0.002083
+        (".//tendon/spatial[@name='string']", "width", 0.003 / 12)), {}),  # 0.003 -> 0.00025
+    "cartpole_swingup_subtle": ("cartpole", "swingup", (  # pole radius 0.045 -> 0.00225
+        (".//default/default[@class='pole']/geom", "size", 0.045 / 20),), {}),
+    "finger_turn_subtle": ("finger", "turn_hard", (), {"_target_radius": 0.03 / 2}),
+    "point_mass_subtle": ("point_mass", "easy", (  # 0.015 -> 0.0025 and 0.01 -> 0.001667
+        (".//geom[@name='target']", "size", 0.015 / 6),
+        (".//geom[@name='pointmass']", "size", 0.01 / 6)), {}),
+    "reacher_subtle": ("reacher", "hard", (), {"_target_size": 0.015 / 3}),
 }
 
+
+def edit_xml(xml, edits) -> str:
+    """Return the MJCF ``xml`` (str or bytes) with each (XPath, attribute, value) edit applied.
+
+    Raises:
+        ValueError: an XPath matches no element (the dm_control XML changed).
+    """
+    from lxml import etree
+
+    root = etree.fromstring(xml.encode() if isinstance(xml, str) else xml)
+    for path, attribute, value in edits:
+        element = root.find(path)
+        if element is None:
+            raise ValueError(f"no element {path} in the MJCF model: the DMC-Subtle edits need "
+                             "updating for this dm_control version")
+        element.set(attribute, repr(float(value)))
+    return etree.tostring(root, encoding="unicode")
+
+
+def _load_subtle(suite, name: str, seed: int):
+    """Build a DMC-Subtle task: dm_control's task object on the physics of the edited XML.
+
+    The task object (its arguments, its seeded random state), control timestep and time limit
+    are those of ``suite.load(domain, task)``; only the physics is replaced by one compiled from
+    the domain's XML with the edits of ``SUBTLE_TASKS`` (and the domain's assets).
+    """
+    from dm_control.rl import control
+
+    domain, task_name, xml_edits, task_attrs = SUBTLE_TASKS[name]
+    env = suite.load(domain, task_name, task_kwargs={"random": seed})
+    if xml_edits:
+        module = getattr(suite, domain)
+        xml, assets = module.get_model_and_assets()
+        physics = module.Physics.from_xml_string(edit_xml(xml, xml_edits), assets)
+        env = control.Environment(physics, env.task, time_limit=module._DEFAULT_TIME_LIMIT,
+                                  control_timestep=env.control_timestep())
+    for attr, value in task_attrs.items():
+        if not hasattr(env.task, attr):
+            raise RuntimeError(f"dm_control's {domain} task has no attribute {attr!r}; "
+                               "the DMC-Subtle edits need updating")
+        setattr(env.task, attr, value)
+    return env, domain
+
+
 _DMC_CAMERA = {"quadruped": 2, "fish": 3}  # every other domain uses camera 0
-
-
-def _shrink_geom(physics, name: str, radius: float) -> None:
-    """Set a sphere's or capsule's radius on the compiled model, with its bounding volumes."""
-    import mujoco
-
-    model = physics.model
-    geom_id = physics.model.name2id(name, "geom")
-    geom_type = int(model.geom_type[geom_id])
-    model.geom_size[geom_id, 0] = radius
-    if geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
-        model.geom_rbound[geom_id] = radius
-        model.geom_aabb[geom_id, 3:6] = radius
-    elif geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        half_length = float(model.geom_size[geom_id, 1])
-        model.geom_rbound[geom_id] = radius + half_length
-        model.geom_aabb[geom_id, 3:6] = (radius, radius, radius + half_length)
-    else:
-        raise ValueError(f"geom {name!r} is neither a sphere nor a capsule")
 
 
 def _missing_package(exc: ModuleNotFoundError, package: str) -> bool:
@@ -503,7 +532,7 @@ class DMCEnv:
         """Load the task.
 
         Args:
-            task: a dm_control name ``<domain>_<task>`` or a key of ``SUBTLE_SIZES``.
+            task: a dm_control name ``<domain>_<task>`` or a key of ``SUBTLE_TASKS``.
             seed: task random seed (initial states, targets).
             obs: "pixels" (``image``) or "state" (``state``: all observation arrays flattened
                 and concatenated in the suite's key order, float32).
@@ -516,25 +545,16 @@ class DMCEnv:
         self._height, self._width = _check_size(size)
         suite = _import_dm_control_suite()
         _patch_dm_control_numpy()
-        if task in SUBTLE_SIZES:
-            domain, task_name, geoms, tendons, task_attrs = SUBTLE_SIZES[task]
+        if task in SUBTLE_TASKS:
+            self._env, domain = _load_subtle(suite, task, seed)
         else:
             parsed = _parse_dmc_name(task)
             if parsed is None:
                 check_task(task)  # raises the one-line error with close matches
                 raise ValueError(f"{task!r} is not a dm_control task")
-            (domain, task_name), geoms, tendons, task_attrs = parsed, {}, {}, {}
-        self._env = suite.load(domain, task_name, task_kwargs={"random": seed})
+            domain, task_name = parsed
+            self._env = suite.load(domain, task_name, task_kwargs={"random": seed})
         physics = self._env.physics
-        for attr, value in task_attrs.items():
-            if not hasattr(self._env.task, attr):
-                raise RuntimeError(f"dm_control's {domain} task has no attribute {attr!r}; "
-                                   "the DMC-Subtle patch needs updating")
-            setattr(self._env.task, attr, value)
-        for name, radius in geoms.items():
-            _shrink_geom(physics, name, radius)
-        for name, width in tendons.items():
-            physics.named.model.tendon_width[name] = width
         if fast_render:
             _apply_fast_render(physics.model)
         self.task = task

@@ -261,7 +261,7 @@ def test_fast_render_switches_off_shadows_multisampling_reflections():
 
 # ----------------------------------------------------------------------------- DMC-Subtle
 
-SPEC_SUBTLE_SIZES = {  # SPEC.md §10.2, "resulting size"
+PAPER_SUBTLE_SIZES = {  # paper §4 (DMC-Subtle): the shrunk sizes
     "ball_in_cup_catch_subtle": {("geom", "ball"): 0.002083, ("tendon", "string"): 0.00025},
     "cartpole_swingup_subtle": {("geom", "pole_1"): 0.00225},
     "finger_turn_subtle": {("site", "target"): 0.015},
@@ -283,17 +283,69 @@ def model_size(physics, kind, name):
 
 
 @pytest.mark.parametrize("task", envs.TASKS["dmc_subtle"])
-def test_subtle_sizes_equal_spec_and_differ_from_original(task):
-    """Subtle sizes equal SPEC §10.2, are smaller than DMC's, and masses are unchanged."""
+def test_subtle_sizes_equal_the_papers_and_differ_from_original(task):
+    """Subtle sizes equal the paper's (§4), are smaller than DMC's, and the task steps."""
     subtle, original = envs.make_env(task, 0), envs.make_env(ORIGINAL_TASK[task], 0)
     subtle.reset(), original.reset()  # reacher/finger write the target size at episode start
-    for (kind, name), size in SPEC_SUBTLE_SIZES[task].items():
+    for (kind, name), size in PAPER_SUBTLE_SIZES[task].items():
         assert model_size(subtle.physics, kind, name) == pytest.approx(size, rel=2e-4)
         assert model_size(original.physics, kind, name) > 1.9 * size
-    # Only sizes change: the dynamics (masses) are those of the original task.
-    np.testing.assert_array_equal(subtle.physics.model.body_mass,
-                                  original.physics.model.body_mass)
     run_random(task, steps=2)
+
+
+# The edits written out by hand: (domain, [(tag, name or default class, attribute, value)]).
+# Reacher and finger are not edited in the XML (their task sets the target size at reset).
+REFERENCE_XML_EDITS = {
+    "ball_in_cup_catch_subtle": ("ball_in_cup", [("geom", "ball", "size", "0.0020833333"),
+                                                 ("spatial", "string", "width", "0.00025")]),
+    "cartpole_swingup_subtle": ("cartpole", [("default-geom", "pole", "size", "0.00225")]),
+    "point_mass_subtle": ("point_mass", [("geom", "target", "size", "0.0025"),
+                                         ("geom", "pointmass", "size", "0.0016666667")]),
+    "finger_turn_subtle": ("finger", []),
+    "reacher_subtle": ("reacher", []),
+}
+
+
+def compile_reference(task):
+    """MjModel of the domain's XML with REFERENCE_XML_EDITS applied, compiled by mujoco itself."""
+    import importlib
+
+    import mujoco
+    from lxml import etree
+
+    domain, edits = REFERENCE_XML_EDITS[task]
+    xml, assets = importlib.import_module(f"dm_control.suite.{domain}").get_model_and_assets()
+    root = etree.fromstring(xml)
+    for tag, name, attribute, value in edits:
+        if tag == "default-geom":
+            [element] = root.xpath(f"//default[@class='{name}']/geom")
+        else:
+            [element] = root.xpath(f"//{tag}[@name='{name}']")
+        element.attrib[attribute] = value
+    return mujoco.MjModel.from_xml_string(etree.tostring(root).decode(), assets)
+
+
+@pytest.mark.parametrize("task", envs.TASKS["dmc_subtle"])
+def test_subtle_models_are_the_edited_xml_compiled_afresh(task):
+    """Masses and inertias are those MuJoCo derives from the edited XML (not DMC's): the
+    env's compiled model equals the hand-edited XML compiled here, before any episode."""
+    env = envs.make_env(task, 0, obs="state")  # selects the GL backend before mujoco loads
+    reference, model = compile_reference(task), env.physics.model
+    for field in ("body_mass", "body_inertia", "geom_size"):
+        np.testing.assert_allclose(getattr(model, field), getattr(reference, field),
+                                   rtol=1e-6, atol=1e-12, err_msg=field)
+    np.testing.assert_allclose(model.tendon_width, reference.tendon_width, rtol=1e-6)
+
+
+def test_subtle_ball_is_the_density_defined_mass_of_the_small_sphere():
+    """Ball-in-cup's ball has no explicit mass: density 1000 kg/m³ × (4/3)π(0.025/12)³ ≈
+    3.79e-5 kg (DMC's ball: 0.0654 kg); the pole keeps its explicit 0.1 kg."""
+    ball = envs.make_env("ball_in_cup_catch_subtle", 0, obs="state").physics.named.model
+    assert float(ball.body_mass["ball"]) == pytest.approx(1000 * 4 / 3 * math.pi
+                                                          * (0.025 / 12) ** 3, rel=1e-6)
+    assert float(ball.body_mass["ball"]) == pytest.approx(3.79e-5, rel=1e-3)
+    pole = envs.make_env("cartpole_swingup_subtle", 0, obs="state").physics.named.model
+    assert float(pole.body_mass["pole_1"]) == pytest.approx(0.1)
 
 
 def reward_at_offset(task, offset):
