@@ -92,8 +92,7 @@ def twohot(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
 class TwoHot:
     r"""Categorical over the symexp bins, read as a scalar prediction (SPEC §4.3, §5.8).
 
-    mean = Σ_k softmax(l)_k · b_k, summed from both ends towards the centre so that uniform
-    probabilities give exactly 0 (the two halves cancel term by term).
+    mean = Σ_k softmax(l)_k · b_k, with mirrored bins added pairwise (``mean``).
     log_prob(y) = Σ_k twohot(y)_k · log softmax(l)_k.
 
     Args:
@@ -107,13 +106,20 @@ class TwoHot:
         self._log_probs = None  # log softmax, computed once however many targets are scored
 
     def mean(self) -> torch.Tensor:
-        """(...) expected value in raw space."""
+        r"""(...) expected value Σ_k p_k b_k in raw space, with the mirrored bins paired first.
+
+        The bins are symmetric (b_{m−j} = −b_{m+j} around the centre bin m), so the sum is taken
+        as p_m b_m + Σ_j (p_{m−j} b_{m−j} + p_{m+j} b_{m+j}): each pair cancels to its small
+        difference before anything is added to it, so broad (near-uniform) distributions keep
+        their small mean instead of losing it between two large half-sums (as the official code
+        and DreamerV3 do).
+        """
         probs = self.logits.softmax(-1)
         mid = (self.bins.shape[0] - 1) // 2
-        # Lower half outermost-first and upper half outermost-first: pairwise exact negatives.
-        lower = (probs[..., :mid] * self.bins[:mid]).sum(-1)
-        upper = (probs[..., mid + 1:].flip(-1) * self.bins[mid + 1:].flip(-1)).sum(-1)
-        return lower + upper + probs[..., mid] * self.bins[mid]
+        weighted = probs * self.bins  # (..., K)
+        lower = weighted[..., :mid].flip(-1)  # b_{m−1}, b_{m−2}, … outwards
+        upper = weighted[..., mid + 1:]  # b_{m+1}, b_{m+2}, … outwards
+        return (lower + upper).sum(-1) + weighted[..., mid]
 
     def log_prob(self, target: torch.Tensor) -> torch.Tensor:
         r"""(...) log-likelihood of raw-space targets (no symlog: the bins are already raw).

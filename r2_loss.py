@@ -60,8 +60,10 @@ def redundancy_reduction_loss(z: torch.Tensor, e: torch.Tensor, lambd: float = 5
             indicator: it falls towards 1 when the projected latents collapse onto few
             directions (the paper advises monitoring C for collapse). Only if ``with_rank``.
     """
-    e = e.detach()  # sg(e): the target side of the loss gets no gradient (SPEC §4.2)
-    corr = cross_correlation(z, e)  # (E, E)
+    e = e.detach()  # sg(e): the target side of the loss gets no gradient (paper §2)
+    # float32 whatever the autocast state: near C_ii = 1 bfloat16 resolves only 2^-8.
+    with torch.autocast(z.device.type, enabled=False):
+        corr = cross_correlation(z, e)  # (E, E)
     diag = torch.diagonal(corr)
     on_diag = (1.0 - diag).square().sum()
     off_diag = corr.square().sum() - diag.square().sum()

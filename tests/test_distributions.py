@@ -104,6 +104,34 @@ def test_twohot_mean_exactly_zero_for_uniform_logits():
     assert (mean == 0).all(), mean
 
 
+def test_twohot_mean_keeps_a_small_value_on_a_broad_distribution():
+    """Uniform logits but one bin next to the centre slightly raised: the mean is tiny
+    (~1e-7) and must survive (summing each half of the bins first rounds it to 0); against
+    a float64 evaluation of Σ_k p_k b_k from the same float32 probabilities."""
+    bins = symexp_bins(255)
+    logits = torch.zeros(3, 255)
+    logits[0, 128], logits[1, 126], logits[2, 200] = 1e-4, 3e-4, 1e-5
+    probs = logits.softmax(-1)
+    reference = (probs.double() * bins.double()).sum(-1)
+    mean = TwoHot(logits, bins).mean()
+    assert (reference[:2].abs() < 1e-6).all() and (reference[:2].abs() > 1e-8).all()
+    torch.testing.assert_close(mean.double(), reference, rtol=2e-2, atol=0)  # summing halves first gives 0
+
+
+def test_twohot_mean_against_float64_on_near_uniform_and_peaked_logits():
+    """Σ_k p_k b_k with the mirrored bins paired: close to float64 on broad distributions
+    (whose half-sums are ~1e6 and lose everything below ~0.25 in float32) and peaked ones."""
+    bins = symexp_bins(255)
+    torch.manual_seed(0)
+    broad = torch.randn(64, 255) * 1e-6
+    peaked = torch.randn(64, 255) * 0.1
+    peaked[torch.arange(64), torch.randint(0, 255, (64,))] += 30.0
+    for logits, atol, rtol in ((broad, 1.0, 0.0), (peaked, 1e-3, 1e-5)):
+        probs = logits.softmax(-1)
+        reference = (probs.double() * bins.double()).sum(-1)
+        torch.testing.assert_close(TwoHot(logits, bins).mean().double(), reference, rtol=rtol, atol=atol)
+
+
 def test_twohot_mean_and_log_prob_match_formula():
     torch.manual_seed(2)
     bins = symexp_bins(255)

@@ -110,3 +110,16 @@ def test_fewer_than_two_samples_fail():
         redundancy_reduction_loss(torch.randn(1, 4), torch.randn(1, 4))
     with pytest.raises((AssertionError, ValueError)):
         cross_correlation(torch.randn(1, 4), torch.randn(1, 4))
+
+
+def test_loss_is_float32_under_bfloat16_autocast():
+    """On a well-predicted batch (z ≈ e, so C_ii ≈ 1 where bfloat16 resolves only 2^-8) the
+    loss under torch.autocast(cpu, bfloat16) agrees with a float64 evaluation to 1e-4."""
+    torch.manual_seed(0)
+    e = torch.randn(512, 256)
+    z = (e + 0.05 * torch.randn(512, 256)).requires_grad_()
+    reference, _ = redundancy_reduction_loss(z.detach().double(), e.double(), with_rank=False)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, _ = redundancy_reduction_loss(z @ torch.eye(256), e, with_rank=False)  # z in bf16, as a projector gives it
+    assert loss.dtype == torch.float32
+    assert abs(loss.item() - reference.item()) <= 1e-4 * reference.item()
