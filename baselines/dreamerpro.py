@@ -16,7 +16,9 @@ gives the targets. With K = 2500 learned prototypes c_k ∈ ℝ³² (unit norm),
     L_norm = mean (‖u_t‖ − 1)² + mean (‖w_t‖ − 1)²
 
 each with scale 1.0. The means in L_swav and L_temp leave out the first ``warm_up`` = 1 step of
-every sequence (the latent after one step knows little of the past); L_norm covers every step.
+every sequence (as Deng et al. do); L_norm covers every step. The gradient of L_swav reaches
+the encoder through u_t, that of L_temp the RSSM and the encoder through f_t; both reach the
+prototypes (once they are unfrozen); the targets q are constants.
 
 What the world model does differently (the official ``_cal_grad``):
 
