@@ -56,8 +56,10 @@ class Replay:
         if self.length < 2:
             raise ValueError(f"replay capacity {capacity} is too small for {num_envs} envs")
         self.num_envs, self.device = num_envs, torch.device(device)
-        # torch.zeros does not touch the pages on the CPU: memory grows as the ring fills.
-        self.data = {name: torch.zeros((self.length, num_envs, *shape), dtype=dtype, device=self.device)
+        # Uninitialised storage (torch.empty touches no page; torch.zeros writes every one): memory
+        # grows as the ring fills. Only filled slots are ever read (``sample``, ``flush``,
+        # ``save_latents`` stay within ``size``; ``load`` zeroes the latents it cannot restore).
+        self.data = {name: torch.empty((self.length, num_envs, *shape), dtype=dtype, device=self.device)
                      for name, (shape, dtype) in spec.items()}
         self.pos = 0  # next write index; always added % length
         self.size = 0  # filled steps per column
@@ -194,6 +196,8 @@ class Replay:
         self.added = self.saved = added
         self.pos, self.size = added % self.length, added - cursor
         self.rng.bit_generator.state = state["rng"]
+        for name in LATENT_FIELDS:  # zero unless the snapshot below restores them
+            self.data[name][self._slots(cursor, added)] = 0
         if latents is not None and self.size:
             saved_first = added - int(state["size"])  # the snapshot holds steps saved_first … added − 1
             try:

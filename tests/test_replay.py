@@ -134,3 +134,25 @@ def test_capacity_checks():
     replay = filled(3)
     with pytest.raises(AssertionError):
         replay.sample(2, 3)
+
+
+def resident_bytes() -> int:
+    with open("/proc/self/statm") as handle:
+        return int(handle.read().split()[1]) * 4096
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/statm"), reason="needs Linux /proc")
+def test_storage_fills_lazily_resident_memory_grows_as_the_ring_fills():
+    """A debug-size replay of the default 500k capacity (~6.3 GB when full) takes almost no
+    resident memory when built: no page is touched before a step is stored in it."""
+    debug = spec(stoch=(8, 4), deter=64, action=6, image=(64, 64, 3))
+    before = resident_bytes()
+    replay = Replay(500_000, 16, debug)
+    grown = resident_bytes() - before
+    assert Replay.bytes_per_step(debug) * 500_000 > 6e9
+    assert grown < 0.5 * 2**30, f"building the replay took {grown / 2**30:.2f} GiB resident"
+    step = {name: torch.ones((16, *shape), dtype=dtype) for name, (shape, dtype) in debug.items()}
+    for _ in range(2000):
+        replay.add(step)
+    assert resident_bytes() - before > 2000 * 16 * 12288 * 0.9  # stored steps do take memory
+    del replay
