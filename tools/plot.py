@@ -228,15 +228,16 @@ class Group:
     seeds: list  # per run: {frame: value}
 
 
-def group_runs(runs: list, metric: str | None, bin_frames: int) -> dict:
-    """{(task, obs): {agent: Group}}, panels and agents in sorted order; runs without a point of
-    the metric are left out with a warning."""
+def group_runs(runs: list, metric: str | None, bin_frames: int) -> tuple:
+    """({(task, obs): {agent: Group}}, [runs left out]): panels in sorted order, R2-Dreamer first
+    within a panel; a run without a point of the metric (yet) is left out."""
     panels: dict = {}
+    left_out = []
     for run in runs:
         key = metric or default_metric(run.task)
         points = seed_points(run.records, key, bin_frames)
         if not points:
-            _common.warn(f"{run.path}: no {key!r} in metrics.jsonl yet, left out")
+            left_out.append((run, key))
             continue
         agents = panels.setdefault((run.task, run.obs), {})
         group = agents.setdefault(run.agent, Group(run.task, run.obs, run.agent, key, [], []))
@@ -245,7 +246,9 @@ def group_runs(runs: list, metric: str | None, bin_frames: int) -> dict:
     for agents in panels.values():
         for group in agents.values():
             check_group(group)
-    return {panel: dict(sorted(panels[panel].items(), key=lambda item: agent_order(item[0]))) for panel in sorted(panels)}
+    ordered = {panel: dict(sorted(panels[panel].items(), key=lambda item: agent_order(item[0])))
+               for panel in sorted(panels)}
+    return ordered, left_out
 
 
 def agent_order(agent: str):
@@ -291,10 +294,10 @@ def panel_title(task: str, obs: str) -> str:
     return f"{task} (state)" if obs == "state" else task
 
 
-def plot(panels: dict, references: dict, methods: tuple, out: Path, columns: int = 4, dpi: int = 100,
-         xlim: str = "all") -> None:
-    """One panel per (task, obs); per agent the mean over seeds and the min–max band; the
-    reference bands of ``methods`` where the panel's task has them."""
+def make_figure(panels: dict, references: dict, methods: tuple, columns: int = 4, xlim: str = "all"):
+    """The matplotlib figure (Agg backend): one panel per (task, obs); per agent the mean over
+    seeds and the min–max band; the reference bands of ``methods`` where the panel's task has
+    them and the panel shows eval/return."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -345,6 +348,14 @@ def plot(panels: dict, references: dict, methods: tuple, out: Path, columns: int
         order = ours + [label for label in handles if label not in ours]
         fig.legend([handles[label] for label in order], order, loc="outside lower center",
                    ncol=max(1, min(len(handles), int(3.6 * columns / 2.7))), fontsize=9, frameon=False)
+    return fig
+
+
+def plot(panels: dict, references: dict, methods: tuple, out: Path, columns: int = 4, dpi: int = 100,
+         xlim: str = "all") -> None:
+    """Write ``make_figure``'s figure to ``out``."""
+    import matplotlib.pyplot as plt
+    fig = make_figure(panels, references, methods, columns, xlim)
     try:
         fig.savefig(out, dpi=dpi)
     except (OSError, ValueError) as exc:
@@ -431,12 +442,14 @@ def main(argv=None) -> int:
     for run in runs:
         if run.path.resolve() in out.resolve().parents:
             raise ToolError(f"--out {args.out} lies inside the run folder {run.path}: tools do not write into runs")
-    panels = group_runs(runs, args.metric, args.bin)
+    panels, left_out = group_runs(runs, args.metric, args.bin)
     if not panels:
         key = args.metric or "eval/return (eval/success for Meta-World)"
         present = sorted({name for run in runs for record in run.records for name in record} - {"step"})
         raise ToolError(f"none of the {len(runs)} run(s) has a record of {key} yet"
                         + (f" (keys present: {', '.join(present)})" if present else ""))
+    for run, key in left_out:
+        _common.warn(f"{run.path}: no {key!r} in metrics.jsonl yet, left out")
     methods = () if args.reference == "none" else REFERENCE_METHODS if args.reference == "all" else (args.reference,)
     references = read_reference() if methods else {}
     plot(panels, references, methods, out, columns=args.columns, dpi=args.dpi, xlim=args.xlim)
