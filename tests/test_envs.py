@@ -1,7 +1,8 @@
-"""Tests of envs.py: the observation format, the three benchmark suites, names, vector envs.
+r"""Tests of envs.py: task names, the observation format, DMC and DMC-Subtle (paper §4).
 
 The default run builds one representative task per suite; ``-m slow`` adds the sweep over all
-75 tasks of the paper.
+75 tasks of the paper. Meta-World, the synthetic task, rendering backends and vector envs have
+their own test files.
 """
 
 import math
@@ -23,7 +24,8 @@ def check_observation(obs, env, first):
     for key, (shape, dtype) in env.obs_space.items():
         assert obs[key].shape == shape and obs[key].dtype == dtype, key
     assert isinstance(obs["reward"], np.float32) and np.isfinite(obs["reward"])
-    for flag in ("is_first", "is_last", "is_terminal"):
+    assert set(env.flags) == set(obs) - set(env.obs_space) - {"reward"}
+    for flag in env.flags:
         assert isinstance(obs[flag], (bool, np.bool_)), flag
     assert bool(obs["is_first"]) == first
     if first:
@@ -49,7 +51,7 @@ def run_random(task, steps=3, seed=0, **kwargs):
 
 
 def test_task_lists_have_the_papers_counts():
-    """TASKS holds SPEC §10's 20 + 5 + 50 tasks (+ synthetic) and list_tasks prints them all."""
+    """TASKS holds the paper's 20 + 5 + 50 tasks (§4, + synthetic); list_tasks prints them all."""
     assert {k: len(v) for k, v in envs.TASKS.items()} == {
         "dmc": 20, "dmc_subtle": 5, "metaworld": 50, "synthetic": 1}
     listing = envs.list_tasks()
@@ -91,76 +93,6 @@ def test_bad_arguments_give_clear_errors():
         env.step(np.zeros(3))
 
 
-# ----------------------------------------------------------------------------- synthetic
-
-
-def test_synthetic_dot_shapes_and_episode_length():
-    """synthetic_dot: 64×64 uint8 images, 50 agent steps, time limit → is_last only."""
-    env = envs.make_env("synthetic_dot", 0)
-    assert env.obs_space == {"image": ((64, 64, 3), np.dtype(np.uint8))} and env.action_dim == 2
-    obs = env.reset()
-    check_observation(obs, env, first=True)
-    for step in range(1, 51):
-        obs = env.step(np.zeros(2))
-        check_observation(obs, env, first=False)
-        assert bool(obs["is_last"]) == (step == 50)  # 100 frames at action repeat 2
-        assert not obs["is_terminal"]  # a time limit is not a termination
-    with pytest.raises(RuntimeError, match="reset"):
-        env.step(np.zeros(2))
-
-
-def test_synthetic_dot_dynamics_and_reward_match_a_naive_reference():
-    """Positions and summed rewards equal a scalar loop of the stated dynamics."""
-    env = envs.make_env("synthetic_dot", 3, obs="state")
-    assert env.obs_space == {"state": ((2,), np.dtype(np.float32))}
-    position = env.reset()["state"].astype(np.float64)
-    assert np.all(np.abs(position) <= 1)
-    rng = np.random.default_rng(1)
-    for _ in range(50):
-        action = rng.uniform(-2, 2, 2)  # out-of-range actions are clipped
-        expected_reward = 0.0
-        for _ in range(2):
-            for axis in range(2):
-                moved = position[axis] + 0.1 * min(max(action[axis], -1.0), 1.0)
-                position[axis] = min(max(moved, -1.0), 1.0)
-            expected_reward -= math.sqrt(position[0] ** 2 + position[1] ** 2) / math.sqrt(2)
-        obs = env.step(action)
-        np.testing.assert_allclose(obs["state"], position, atol=1e-6)
-        assert obs["reward"] == pytest.approx(expected_reward, abs=1e-5)
-        assert -2.0 <= obs["reward"] <= 0.0  # per-frame reward in [-1, 0], two frames
-
-
-def test_synthetic_dot_image_shows_target_at_centre_and_agent_at_p():
-    """The red disc is drawn at p, the green target at the centre, on black."""
-    pixels = envs.make_env("synthetic_dot", 5)
-    state = envs.make_env("synthetic_dot", 5, obs="state")
-    image, position = pixels.reset()["image"], state.reset()["state"]
-    assert tuple(image[32, 32]) == (0, 255, 0) or tuple(image[32, 32]) == (255, 0, 0)
-    red = np.argwhere((image[..., 0] == 255) & (image[..., 1] == 0))
-    centre_row, centre_col = red.mean(axis=0)
-    # Pixel centre (row, col) -> x = (col + .5) / 32 - 1, y = 1 - (row + .5) / 32.
-    assert (centre_col + 0.5) / 32 - 1 == pytest.approx(position[0], abs=0.05)
-    assert 1 - (centre_row + 0.5) / 32 == pytest.approx(position[1], abs=0.05)
-    colours = {tuple(c) for c in np.unique(image.reshape(-1, 3), axis=0).tolist()}
-    assert colours == {(0, 0, 0), (0, 255, 0), (255, 0, 0)}
-
-
-def test_synthetic_dot_is_deterministic_given_the_seed():
-    """Same seed → identical frames over two episodes; another seed differs."""
-    def rollout(seed):
-        """Frames of two 50-step episodes with a fixed action."""
-        env = envs.make_env("synthetic_dot", seed)
-        frames = [env.reset()["image"]]
-        for _ in range(2):  # two episodes: the start positions come from the seeded generator
-            for _ in range(50):
-                frames.append(env.step(np.array([0.3, -0.7]))["image"])
-            frames.append(env.reset()["image"])
-        return np.stack(frames)
-
-    np.testing.assert_array_equal(rollout(0), rollout(0))
-    assert not np.array_equal(rollout(0), rollout(1))
-
-
 # ----------------------------------------------------------------------------- one task per suite
 
 
@@ -187,7 +119,7 @@ def test_dmc_state_is_all_observations_flattened_in_suite_order():
 
 
 def test_dmc_cameras():
-    """Camera 2 for quadruped, 3 for fish, 0 otherwise (SPEC §10.1, §10.2)."""
+    """Camera 2 for quadruped, 3 for fish, 0 otherwise (DMC-Subtle too)."""
     assert envs.make_env("quadruped_walk", 0)._camera == 2
     assert envs.make_env("fish_swim", 0)._camera == 3
     assert envs.make_env("cheetah_run", 0)._camera == 0
@@ -375,151 +307,6 @@ def test_subtle_sizes_change_the_success_tolerance():
     physics = env.physics
     assert physics.dist_to_target() == pytest.approx(
         np.linalg.norm(physics.to_target()) - 0.015)
-
-
-# ----------------------------------------------------------------------------- Meta-World
-
-
-def test_metaworld_rerandomises_goal_between_resets():
-    """With the freeze flag off, each reset draws a new goal (part of the MT1 state)."""
-    env = envs.make_env("mw_push", 0, obs="state")
-    goals = [env.reset()["state"][36:39].copy() for _ in range(3)]  # goal is in the MT obs
-    assert not np.allclose(goals[0], goals[1]) and not np.allclose(goals[1], goals[2])
-    np.testing.assert_allclose(goals[-1], env._env._target_pos, atol=1e-6)
-
-
-def test_metaworld_reports_success_with_scripted_policy():
-    """Meta-World's scripted reach policy reaches success=True; success does not terminate."""
-    from metaworld.policies import SawyerReachV3Policy
-
-    env, policy = envs.make_env("mw_reach", 0, obs="state"), SawyerReachV3Policy()
-    obs = env.reset()
-    successes = []
-    while not obs["is_last"]:
-        obs = env.step(np.clip(policy.get_action(obs["state"].astype(np.float64)), -1, 1))
-        successes.append(bool(obs["success"]))
-    assert any(successes) and not obs["is_terminal"]  # success does not terminate
-
-
-def test_metaworld_success_on_any_substep():
-    """success is True when the env reported it on any sub-step of the action repeat."""
-    env = envs.make_env("mw_reach", 0, obs="state")
-    env.reset()
-    inner_step, calls = env._env.step, []
-
-    def step_with_success_on_first_substep(action):
-        """Step the real env, reporting success only on the first call."""
-        state, reward, terminated, truncated, info = inner_step(action)
-        calls.append(1)
-        return state, reward, terminated, truncated, dict(info, success=float(len(calls) == 1))
-
-    env._env.step = step_with_success_on_first_substep
-    assert env.step(np.zeros(4))["success"]  # set on sub-step 1 of 2 only
-    assert len(calls) == 2 and not env.step(np.zeros(4))["success"]
-
-
-def test_metaworld_frames_are_upright():
-    """The corner2 view looks down on the wooden table top, which fills the lower part of an
-    upright frame, while the upper part shows the grey backdrop and the red robot arm. So the
-    share of wood-coloured pixels (brown: R > G > B, unlike grey or the red arm where G ≈ B)
-    is large in the bottom rows and near zero in the top rows; an upside-down frame (the raw
-    MuJoCo render, before the flip) shows the opposite."""
-
-    def wood_share(rows):
-        """Share of wood-brown pixels among ``rows``."""
-        red, green, blue = (rows[..., channel].astype(int) for channel in range(3))
-        return ((red - green > 15) & (green - blue > 6) & (red > 60)).mean()
-
-    for task in ("mw_reach", "mw_drawer-open", "mw_window-close"):
-        env = envs.make_env(task, 0)
-        image = env.reset()["image"]
-        assert wood_share(image[-16:]) > 0.4 and wood_share(image[:16]) < 0.1, task
-        raw = env._env.render()  # unflipped frame of the same state
-        np.testing.assert_array_equal(raw[::-1], image)
-        assert wood_share(raw[:16]) > 0.4
-        env.close()
-
-
-# ----------------------------------------------------------------------------- rendering backend
-
-
-def test_backend_respects_user_choice_and_reports_missing_packages(monkeypatch):
-    """MUJOCO_GL kept when set; EGL → OSMesa fallback; else one line naming the packages."""
-    monkeypatch.setenv("MUJOCO_GL", "osmesa")
-    assert envs._select_gl_backend() is None and os.environ["MUJOCO_GL"] == "osmesa"
-    monkeypatch.delenv("MUJOCO_GL")
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(envs, "_egl_works", lambda: False)
-    monkeypatch.setattr(envs, "_osmesa_works", lambda: True)
-    monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
-    assert envs._select_gl_backend() is None and os.environ["MUJOCO_GL"] == "osmesa"
-    monkeypatch.delenv("MUJOCO_GL")
-    monkeypatch.setattr(envs, "_osmesa_works", lambda: False)
-    message = envs._select_gl_backend()
-    assert os.environ["MUJOCO_GL"] == "disable"  # state-based tasks still run
-    assert "\n" not in message and "libegl1 libgl1" in message and "libosmesa6" in message
-    # The first render raises that message.
-    monkeypatch.setattr(envs, "_GL_ERROR", message)
-    env = envs.make_env("walker_walk", 0)
-    with pytest.raises(RuntimeError, match="libosmesa6"):
-        env.reset()
-    envs.make_env("walker_walk", 0, obs="state").reset()  # no rendering needed
-
-
-def test_egl_probe_runs():
-    """The ctypes backend probes run and return booleans on this machine."""
-    assert isinstance(envs._egl_works(), bool) and isinstance(envs._osmesa_works(), bool)
-
-
-# ----------------------------------------------------------------------------- vector envs
-
-
-@pytest.mark.parametrize("num_envs", [1, 2])
-def test_vector_env_autoreset_matches_single_env_reference(num_envs):
-    """After is_last, the next step returns the reset observation (is_first, reward 0) and
-    ignores the action; env i behaves exactly like make_env(task, seed + i)."""
-    vec = envs.VectorEnv("synthetic_dot", 10, num_envs)
-    singles = [envs.make_env("synthetic_dot", 10 + i) for i in range(num_envs)]
-    try:
-        assert vec.num_envs == num_envs and vec.action_dim == 2
-        assert vec.obs_space == {"image": ((64, 64, 3), np.dtype(np.uint8))}
-        obs = vec.reset()
-        expected = [env.reset() for env in singles]
-        rng = np.random.default_rng(0)
-        for step in range(1, 104):  # two episodes of 50 steps, each followed by a reset step
-            actions = rng.uniform(-1, 1, (num_envs, 2)).astype(np.float32)
-            obs = vec.step(actions)
-            for index, env in enumerate(singles):
-                if expected[index]["is_last"]:
-                    expected[index] = env.reset()  # the action of this step is ignored
-                else:
-                    expected[index] = env.step(actions[index])
-                for key, value in expected[index].items():
-                    np.testing.assert_array_equal(obs[key][index], value, err_msg=key)
-            assert obs["image"].shape == (num_envs, 64, 64, 3)
-            assert obs["reward"].dtype == np.float32 and obs["is_first"].dtype == np.bool_
-            assert bool(obs["is_last"][0]) == (step in (50, 101))
-            assert bool(obs["is_first"][0]) == (step in (51, 102))
-            if step in (51, 102):
-                assert (obs["reward"] == 0).all()
-        assert obs["reward"][0] != 0  # step 103 is an ordinary step again
-    finally:
-        vec.close()
-    with pytest.raises(ValueError, match="actions must have shape"):
-        envs.VectorEnv("synthetic_dot", 0, 1).step(np.zeros((2, 2)))
-
-
-@pytest.mark.slow
-def test_vector_env_metaworld_has_success_key():
-    """A 2-process Meta-World VectorEnv stacks state and success."""
-    vec = envs.VectorEnv("mw_reach", 0, 2, obs="state")
-    try:
-        obs = vec.reset()
-        obs = vec.step(np.zeros((2, 4)))
-        assert obs["success"].shape == (2,) and obs["state"].shape == (2, 39)
-    finally:
-        vec.close()
 
 
 # ----------------------------------------------------------------------------- full sweep

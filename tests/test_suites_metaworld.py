@@ -66,3 +66,63 @@ def test_button_press_topdown_wall_reward_is_the_3_0_0_formula():
         differs += abs(expected - later) > 1e-3
     assert differs > 10  # the two formulas do tell apart on this trajectory
     env.close()
+
+
+def test_metaworld_rerandomises_goal_between_resets():
+    """With the freeze flag off, each reset draws a new goal (part of the MT1 state)."""
+    env = envs.make_env("mw_push", 0, obs="state")
+    goals = [env.reset()["state"][36:39].copy() for _ in range(3)]  # goal is in the MT obs
+    assert not np.allclose(goals[0], goals[1]) and not np.allclose(goals[1], goals[2])
+    np.testing.assert_allclose(goals[-1], env._env._target_pos, atol=1e-6)
+
+
+def test_metaworld_reports_success_with_scripted_policy():
+    """Meta-World's scripted reach policy reaches success=True; success does not terminate."""
+    from metaworld.policies import SawyerReachV3Policy
+
+    env, policy = envs.make_env("mw_reach", 0, obs="state"), SawyerReachV3Policy()
+    obs = env.reset()
+    successes = []
+    while not obs["is_last"]:
+        obs = env.step(np.clip(policy.get_action(obs["state"].astype(np.float64)), -1, 1))
+        successes.append(bool(obs["success"]))
+    assert any(successes) and not obs["is_terminal"]  # success does not terminate
+
+
+def test_metaworld_success_on_any_substep():
+    """success is True when the env reported it on any sub-step of the action repeat."""
+    env = envs.make_env("mw_reach", 0, obs="state")
+    env.reset()
+    inner_step, calls = env._env.step, []
+
+    def step_with_success_on_first_substep(action):
+        """Step the real env, reporting success only on the first call."""
+        state, reward, terminated, truncated, info = inner_step(action)
+        calls.append(1)
+        return state, reward, terminated, truncated, dict(info, success=float(len(calls) == 1))
+
+    env._env.step = step_with_success_on_first_substep
+    assert env.step(np.zeros(4))["success"]  # set on sub-step 1 of 2 only
+    assert len(calls) == 2 and not env.step(np.zeros(4))["success"]
+
+
+def test_metaworld_frames_are_upright():
+    """The corner2 view looks down on the wooden table top, which fills the lower part of an
+    upright frame, while the upper part shows the grey backdrop and the red robot arm. So the
+    share of wood-coloured pixels (brown: R > G > B, unlike grey or the red arm where G ≈ B)
+    is large in the bottom rows and near zero in the top rows; an upside-down frame (the raw
+    MuJoCo render, before the flip) shows the opposite."""
+
+    def wood_share(rows):
+        """Share of wood-brown pixels among ``rows``."""
+        red, green, blue = (rows[..., channel].astype(int) for channel in range(3))
+        return ((red - green > 15) & (green - blue > 6) & (red > 60)).mean()
+
+    for task in ("mw_reach", "mw_drawer-open", "mw_window-close"):
+        env = envs.make_env(task, 0)
+        image = env.reset()["image"]
+        assert wood_share(image[-16:]) > 0.4 and wood_share(image[:16]) < 0.1, task
+        raw = env._env.render()  # unflipped frame of the same state
+        np.testing.assert_array_equal(raw[::-1], image)
+        assert wood_share(raw[:16]) > 0.4
+        env.close()

@@ -1,0 +1,138 @@
+r"""N environments of ``envs.make_env`` stepped together, each in its own process.
+
+Built on gymnasium's vector envs with autoreset mode NEXT_STEP, which is Dreamer's reset
+semantics: after env i returned is_last, the next ``step`` resets it and returns its reset
+observation (is_first True, reward 0), ignoring that step's action for env i.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from infra import rendering
+
+
+def _make_gym_env(task: str, seed: int, make_env_kwargs: dict):
+    """Build ``envs.make_env(task, seed, **make_env_kwargs)`` wrapped as a gymnasium.Env.
+
+    Module-level (not a lambda) so that it pickles into spawned worker processes.
+    """
+    import gymnasium
+
+    import envs
+
+    class DictObsEnv(gymnasium.Env):
+        """gymnasium view of an env of ``envs``; the observation is the whole obs dict.
+
+        ``step`` returns terminated = is_terminal and truncated = is_last and not
+        is_terminal, so gymnasium's NEXT_STEP autoreset resets the env on the call after an
+        is_last observation (ignoring that call's action) and returns the reset observation.
+        """
+
+        metadata = {"render_modes": []}
+
+        def __init__(self):
+            """Build the wrapped env and its gymnasium spaces."""
+            self.env = envs.make_env(task, seed, **make_env_kwargs)
+            spaces = gymnasium.spaces
+            obs_spaces = {}
+            for key, (shape, dtype) in self.env.obs_space.items():
+                if dtype == np.uint8:
+                    obs_spaces[key] = spaces.Box(0, 255, shape, np.uint8)
+                else:
+                    obs_spaces[key] = spaces.Box(-np.inf, np.inf, shape, dtype)
+            obs_spaces["reward"] = spaces.Box(-np.inf, np.inf, (), np.float32)
+            for key in self.env.flags:  # is_first, is_last, is_terminal (+ success)
+                obs_spaces[key] = spaces.Box(0, 1, (), np.bool_)
+            self.observation_space = spaces.Dict(obs_spaces)
+            self.action_space = spaces.Box(-1.0, 1.0, (self.env.action_dim,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            """Reset the wrapped env (it was seeded at construction; ``seed`` is ignored)."""
+            return self.env.reset(), {}
+
+        def step(self, action):
+            """Step the wrapped env; gymnasium's flags are derived from the obs dict."""
+            obs = self.env.step(action)
+            terminated = bool(obs["is_terminal"])
+            truncated = bool(obs["is_last"]) and not terminated
+            return obs, float(obs["reward"]), terminated, truncated, {}
+
+        def close(self):
+            """Close the wrapped env."""
+            self.env.close()
+
+    return DictObsEnv()
+
+
+class VectorEnv:
+    """N environments stepped together; env i is ``envs.make_env(task, seed + i, **kwargs)``.
+
+    Uses gymnasium's ``AsyncVectorEnv`` (one process per env, "spawn" start method so no
+    OpenGL or torch state is inherited) for num_envs > 1 and ``SyncVectorEnv`` in-process for
+    num_envs = 1, both with autoreset mode NEXT_STEP (see the module docstring).
+
+    ``reset()`` and ``step(actions)`` return a dict of arrays with leading dimension N.
+    """
+
+    def __init__(self, task: str, seed: int, num_envs: int = 1, context: str = "spawn",
+                 **make_env_kwargs):
+        """Start the envs.
+
+        Args:
+            task: task name (see ``envs.list_tasks()``).
+            seed: seed of env 0; env i gets seed + i.
+            num_envs: number of envs N >= 1.
+            context: multiprocessing start method for the workers ("spawn", "forkserver"
+                or "fork"); spawn re-imports the main module, which must not have side
+                effects at import.
+            **make_env_kwargs: obs, size, action_repeat, fast_render (see ``envs.make_env``).
+        """
+        import envs
+
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        envs.check_task(task)
+        # Chosen here, before any worker starts: the workers inherit MUJOCO_GL.
+        rendering.select_backend()
+        import gymnasium
+        from gymnasium.vector import AutoresetMode
+
+        self.num_envs = int(num_envs)
+        env_fns = [functools.partial(_make_gym_env, task, seed + index, dict(make_env_kwargs))
+                   for index in range(self.num_envs)]
+        if self.num_envs == 1:
+            self._vec = gymnasium.vector.SyncVectorEnv(
+                env_fns, autoreset_mode=AutoresetMode.NEXT_STEP)
+        else:
+            self._vec = gymnasium.vector.AsyncVectorEnv(
+                env_fns, context=context, autoreset_mode=AutoresetMode.NEXT_STEP)
+        single = self._vec.single_observation_space
+        self.obs_space = {key: (space.shape, space.dtype) for key, space in single.spaces.items()
+                          if key in ("image", "state")}
+        self.action_dim = int(self._vec.single_action_space.shape[0])
+
+    @staticmethod
+    def _stack(obs: dict) -> dict:
+        """Return the vector env's observation as a plain dict of (N, ...) arrays."""
+        return {key: np.asarray(value) for key, value in obs.items()}
+
+    def reset(self) -> dict:
+        """Reset all envs; returns a dict of arrays with leading dimension N."""
+        obs, _ = self._vec.reset()
+        return self._stack(obs)
+
+    def step(self, actions) -> dict:
+        """Step all envs with ``actions`` (N, A) in [−1, 1]; returns stacked observations."""
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.shape != (self.num_envs, self.action_dim):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {self.action_dim}), "
+                             f"got {actions.shape}")
+        obs, *_ = self._vec.step(actions)
+        return self._stack(obs)
+
+    def close(self) -> None:
+        """Close all envs and their worker processes."""
+        self._vec.close()

@@ -1,0 +1,107 @@
+r"""``synthetic_dot``: a tiny numpy-only pixel task for fast end-to-end tests of the agent.
+
+Not a benchmark of the paper; it follows the observation format of ``envs`` so the agent, the
+replay and the training loop can be tested in seconds without MuJoCo.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from suites import FLAGS, check_action, check_obs_args, check_size
+
+
+class SyntheticDot:
+    r"""A red dot steered to a green target at the image centre; numpy only, for fast tests.
+
+    Dynamics per frame: p ← clip(p + 0.1·clip(a, −1, 1), −1, 1), p ∈ [−1, 1]²; the episode
+    starts with p ~ U([−1, 1]²) from the seeded generator and lasts ``episode_frames`` frames.
+    Per-frame reward r = −‖p‖₂ / √2 ∈ [−1, 0], summed over the action repeat.
+
+    Observations: ``image`` (H, W, 3) uint8 — black background, green disc (radius ≈ 4 px at
+    64×64) at the centre, red disc for the agent drawn on top — or ``state`` = p (2,) float32.
+    """
+
+    action_dim = 2
+    flags = FLAGS
+    step_size = 0.1
+
+    def __init__(self, seed: int = 0, obs: str = "pixels", size=(64, 64), action_repeat: int = 2,
+                 episode_frames: int = 100):
+        """Create the task.
+
+        Args:
+            seed: seed of the numpy Generator that draws the start positions.
+            obs: "pixels" or "state".
+            size: (height, width) of the image.
+            action_repeat: frames per agent step.
+            episode_frames: frames per episode (100 → 50 agent steps at repeat 2).
+        """
+        check_obs_args(obs, action_repeat)
+        self._height, self._width = check_size(size)
+        self._obs = obs
+        self._repeat = int(action_repeat)
+        self._max_steps = max(1, int(episode_frames) // self._repeat)
+        self._rng = np.random.default_rng(seed)
+        self._position = np.zeros(2)
+        self._steps = 0
+        self._done = True
+        # Pixel-centre coordinates in the [-1, 1] frame (x right, y up), precomputed once.
+        cols = (np.arange(self._width) + 0.5) / self._width * 2 - 1
+        rows = 1 - (np.arange(self._height) + 0.5) / self._height * 2
+        self._grid_x = cols[None, :].astype(np.float32)  # (1, W)
+        self._grid_y = rows[:, None].astype(np.float32)  # (H, 1)
+        self._radius = 0.125  # disc radius in [-1, 1] units: 4 px at 64×64, scales with size
+        background = np.zeros((self._height, self._width, 3), np.uint8)
+        target = self._grid_x ** 2 + self._grid_y ** 2 <= self._radius ** 2
+        background[target] = (0, 255, 0)
+        self._background = background
+        if obs == "pixels":
+            self.obs_space = {"image": ((self._height, self._width, 3), np.dtype(np.uint8))}
+        else:
+            self.obs_space = {"state": ((2,), np.dtype(np.float32))}
+
+    def _render(self) -> np.ndarray:
+        """Draw the agent disc over the precomputed background; returns (H, W, 3) uint8."""
+        image = self._background.copy()
+        px, py = self._position
+        agent = (self._grid_x - px) ** 2 + (self._grid_y - py) ** 2 <= self._radius ** 2
+        image[agent] = (255, 0, 0)
+        return image
+
+    def _observation(self, reward: float, is_first: bool, is_last: bool) -> dict:
+        """Assemble the observation dict."""
+        out = {}
+        if self._obs == "pixels":
+            out["image"] = self._render()
+        else:
+            out["state"] = self._position.astype(np.float32)
+        out.update(reward=np.float32(reward), is_first=is_first, is_last=is_last,
+                   is_terminal=False)
+        return out
+
+    def reset(self) -> dict:
+        """Start an episode at a uniformly random position; returns the first observation."""
+        self._position = self._rng.uniform(-1.0, 1.0, size=2)
+        self._steps = 0
+        self._done = False
+        return self._observation(0.0, True, False)
+
+    def step(self, action) -> dict:
+        """Apply the (clipped) action for ``action_repeat`` frames and return the observation."""
+        if self._done:
+            raise RuntimeError("episode is over (or not started): call reset() before step()")
+        action = np.clip(check_action(action, self.action_dim), -1.0, 1.0)
+        reward = 0.0
+        for _ in range(self._repeat):
+            self._position = np.clip(self._position + self.step_size * action, -1.0, 1.0)
+            reward += -float(np.linalg.norm(self._position)) / math.sqrt(2.0)
+        self._steps += 1
+        self._done = self._steps >= self._max_steps
+        return self._observation(reward, False, self._done)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
