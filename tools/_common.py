@@ -9,6 +9,7 @@ helpers here only read run folders; no tool changes the runs it reads.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -143,26 +144,31 @@ def is_finished(run: Path, steps: int) -> bool:
     return last is not None and last >= steps
 
 
-def import_envs_quietly():
-    """Import the project's ``envs`` (for ``envs.TASKS``) without touching any rendering.
+@contextlib.contextmanager
+def no_rendering():
+    """Within the block ``MUJOCO_GL`` is ``disable`` (when unset), then put back as it was.
 
     ``import envs`` picks MuJoCo's headless OpenGL backend at import time when ``MUJOCO_GL`` is
-    unset: it loads libEGL and initialises (then terminates) an EGL display, and sets
-    ``MUJOCO_GL`` for the process and its children. A tool that only reads the task lists should
-    do neither, and the training runs it starts must choose their backend themselves: so
-    ``MUJOCO_GL`` is set to ``disable`` for the import alone and put back as it was.
+    unset: it loads libEGL, initialises (then terminates) an EGL display and sets ``MUJOCO_GL``
+    for the process and its children; dm_control does the like when it is imported. A tool
+    that only reads task lists or checks a config should do none of that, and the training
+    runs it starts must choose their backend themselves.
     """
-    if str(REPO) not in sys.path:
-        sys.path.insert(0, str(REPO))
-    if "envs" in sys.modules:
-        return sys.modules["envs"]
     saved = os.environ.get("MUJOCO_GL")
     os.environ["MUJOCO_GL"] = saved or "disable"
     try:
-        import envs
+        yield
     finally:
         if saved is None:
             os.environ.pop("MUJOCO_GL", None)
         else:
             os.environ["MUJOCO_GL"] = saved
+
+
+def import_envs_quietly():
+    """The project's ``envs`` module (for ``envs.TASKS``), imported under ``no_rendering()``."""
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    with no_rendering():
+        import envs
     return envs
