@@ -1,6 +1,6 @@
-r"""The R2-Dreamer agent: one update step and acting (paper Algorithm 1, SPEC §4.5, §7.6).
+r"""The R2-Dreamer agent: one update step and acting (paper §3, Algorithm 1).
 
-One update, in the official order (SPEC §7.6):
+One update, in the official order:
 
     1. slow critic  θ' ← 0.02 θ + 0.98 θ'
     2. world-model losses on the replay batch → posteriors (z_t, h_t), features f_t
@@ -26,16 +26,19 @@ import math
 import torch
 import torch.nn as nn
 
+from baselines.augment import random_shift
 from behavior import ActorCritic
 from networks import count_parameters
 from optim import LaProp, clip_grad_agc_, warmup_lr
 from world_model import WorldModel
 
-# SPEC §4.5: the scale of every loss term; the names must equal those the losses return.
+# The scale of every loss term (paper §3); the names must equal those the losses return.
 LOSS_SCALES = {"dyn": 1.0, "rep": 0.1, "r2": 0.05, "reward": 1.0, "cont": 1.0,
                "policy": 1.0, "value": 1.0, "repval": 0.3}
-# The decoder baseline (SPEC §12) replaces "r2" with the reconstruction terms, at scale 1.0.
-DECODER_SCALES = {"image": 1.0, "state": 1.0}
+# The baselines (paper §4) replace "r2" with their own terms: the decoder's reconstruction
+# (image and/or state), InfoNCE, or DreamerPro's three prototype losses, each at scale 1.0.
+BASELINE_SCALES = {"dreamer": {"image": 1.0, "state": 1.0}, "infonce": {"infonce": 1.0},
+                   "dreamerpro": {"swav": 1.0, "temp": 1.0, "norm": 1.0}}
 
 
 class Agent(nn.Module):
@@ -45,16 +48,18 @@ class Agent(nn.Module):
         obs_space: env observation space (image and/or state).
         action_dim: A; discrete: one-hot actions.
         model: keyword sizes for WorldModel (deter, hidden, stoch, classes, blocks, depth, units).
-        lr, eps, agc, warmup: optimiser settings (SPEC §7).
+        lr, eps, agc, warmup: optimiser settings (paper §3).
         amp: run the update under bf16 autocast (fp32 weights and optimiser; no loss scaler is
             needed because bf16 has fp32's exponent range — the official code uses fp16 with a
             GradScaler instead).
         loss_scales: overrides of ``LOSS_SCALES``.
+        augment: "shift" trains on randomly shifted images (±3 px, one shift per sequence:
+            the paper's augmentation ablation); "none" (the paper's R2-Dreamer) does not.
     """
 
     def __init__(self, obs_space: dict, action_dim: int, discrete: bool = False, model: dict | None = None,
                  lr: float = 4e-5, eps: float = 1e-20, agc: float = 0.3, warmup: int = 1000,
-                 horizon: int = 15, amp: bool = False, loss_scales: dict | None = None):
+                 horizon: int = 15, amp: bool = False, loss_scales: dict | None = None, augment: str = "none"):
         super().__init__()
         model = dict(model or {})
         self.world_model = WorldModel(obs_space, action_dim, **model)
@@ -63,9 +68,16 @@ class Agent(nn.Module):
         self.action_dim, self.discrete = action_dim, discrete
         self.lr, self.agc, self.warmup, self.amp = lr, agc, warmup, amp
         scales = dict(LOSS_SCALES)
-        if self.world_model.rep_loss == "dreamer":
+        rep_loss = self.world_model.rep_loss
+        if rep_loss != "r2":
             del scales["r2"]
-            scales.update({name: DECODER_SCALES[name] for name in obs_space})  # image and/or state
+            extra = BASELINE_SCALES[rep_loss]
+            if rep_loss == "dreamer":  # a decoder for each observation it has: image and/or state
+                extra = {name: extra[name] for name in obs_space}
+            scales.update(extra)
+        if augment not in ("none", "shift"):
+            raise ValueError(f"unknown augment {augment!r}: use 'none' or 'shift'")
+        self.augment = augment
         self.scales = {**scales, **(loss_scales or {})}
         self.trained = [p for p in self.parameters() if p.requires_grad]  # slow critic excluded
         self.optimizer = LaProp(self.trained, lr=warmup_lr(0, lr, warmup), eps=eps)
@@ -76,8 +88,10 @@ class Agent(nn.Module):
         """Trainable parameters per module (the slow critic is not trained, so not counted)."""
         wm, ac = self.world_model, self.behavior
         counts = {"encoder": wm.encoder, "rssm": wm.rssm}
-        if wm.rep_loss == "r2":
+        if wm.rep_loss in ("r2", "infonce"):
             counts["projector"] = wm.projector
+        elif wm.rep_loss == "dreamerpro":
+            counts["dreamerpro"] = wm.dreamerpro  # prototypes and projections (its EMA copies are not trained)
         else:
             counts.update({name: getattr(wm, name) for name in ("decoder", "state_decoder")
                            if getattr(wm, name) is not None})
@@ -86,52 +100,31 @@ class Agent(nn.Module):
         counts["total"] = sum(counts.values())
         return counts
 
-    def compile_steps(self) -> "Agent":
-        r"""torch.compile the per-step pieces: they run many small elementwise kernels that
-        inductor fuses (the block-GRU gates, RMSNorm + SiLU, the heads). The RSSM loop itself
-        stays in Python, so compilation takes about a minute instead of many. Same mathematics.
-
-        The MLP heads share one ``forward`` whose guards differ per instance and per input shape
-        (acting, imagination, replay batch; with and without grad), more variants than dynamo's
-        default limit of 8 per function, past which it silently runs eagerly; the limit is
-        raised so every variant is compiled once.
-        """
-        import torch._dynamo
-        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-        rssm = self.world_model.rssm
-        rssm.batch_loop_grads = False  # the weight tape is Python state that dynamo can't trace
-        for name in ("core", "posterior_logits", "prior_logits"):
-            setattr(rssm, name, torch.compile(getattr(rssm, name)))
-        for module in (self.world_model.encoder, self.world_model.reward, self.world_model.cont,
-                       self.behavior.actor, self.behavior.critic, self.behavior.slow_critic):
-            module.compile()
-        return self
-
     def _autocast(self, device: torch.device):
         if not self.amp:
             return contextlib.nullcontext()
         return torch.autocast(device.type, dtype=torch.bfloat16)
 
     # ---------------------------------------------------------------------------- update
-    def update(self, sample: dict, with_rank: bool = False):
+    def update(self, sample: dict):
         r"""One gradient update on a replay sample of B slices of T + 1 steps.
 
         Args:
             sample: ``Replay.sample`` output; position 0 gives the context latent, positions
                 1 … T the data, and the action fed with o_t is the stored a_{t−1}.
-            with_rank: also compute the R2 effective-rank metric (for logging updates).
         Returns:
             metrics: dict of python floats.
             stoch (B, T, S, K), deter (B, T, D): detached posteriors for ``Replay.write_latents``.
         """
         device = next(self.parameters()).device
-        batch = {name: value[:, 1:] for name, value in sample.items() if name not in ("time_index", "env_index")}
-        batch["prev_action"] = sample["action"][:, :-1]  # a_{t−1} goes with o_t
-        stoch0, deter0 = sample["stoch"][:, 0].float(), sample["deter"][:, 0].float()  # context latent
+        batch, stoch0, deter0 = self.split_sample(sample)
+        dreamerpro = getattr(self.world_model, "dreamerpro", None)
 
-        self.behavior.update_slow_critic()  # before the losses (SPEC §7.6)
+        self.behavior.update_slow_critic()  # before the losses (official order)
+        if dreamerpro is not None:
+            dreamerpro.update_ema_(self.world_model.encoder)  # the EMA targets move before the losses
         with self._autocast(device):
-            wm_losses, wm_metrics, post = self.world_model.loss(batch, stoch0, deter0, with_rank)
+            wm_losses, wm_metrics, post = self.world_model.loss(batch, stoch0, deter0)
             # sg: imagination starts from the posteriors as constants (no gradient through them).
             start_stoch = post["stoch"].detach().reshape(-1, *post["stoch"].shape[2:])  # (N, S, K)
             start_deter = post["deter"].detach().reshape(-1, post["deter"].shape[-1])  # (N, D)
@@ -144,6 +137,8 @@ class Agent(nn.Module):
 
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
+        if dreamerpro is not None:
+            dreamerpro.zero_frozen_prototype_grad_()  # the prototypes stay put for the first updates
         grad_norms = clip_grad_agc_(self.trained, self.agc)  # (P,) norms before clipping
         finite = torch.isfinite(total) & torch.isfinite(grad_norms).all()
         if bool(finite):
@@ -167,6 +162,26 @@ class Agent(nn.Module):
         # Detached: the replay stores them as constants (the context latents of later slices).
         return metrics, post["stoch"].detach(), post["deter"].detach()
 
+    def split_sample(self, sample: dict):
+        r"""A replay sample of T + 1 steps → the T training steps, with a_{t−1} beside o_t, and the
+        context latent (z_0, h_0) of position 0. With ``augment="shift"`` the images are shifted.
+
+        Returns: batch dict of (B, T, ...), stoch0 (B, S, K), deter0 (B, D).
+        """
+        batch = {name: value[:, 1:] for name, value in sample.items() if name not in ("time_index", "env_index")}
+        batch["prev_action"] = sample["action"][:, :-1]  # a_{t−1} goes with o_t
+        if self.augment == "shift" and "image" in batch:
+            batch["image"] = random_shift(batch["image"])
+        return batch, sample["stoch"][:, 0].float(), sample["deter"][:, 0].float()
+
+    def projection_rank(self, sample: dict) -> float:
+        """Effective rank of P f_t on a replay sample (the collapse monitor; agents with a projector)."""
+        if not hasattr(self.world_model, "projector"):
+            return float("nan")
+        batch, stoch0, deter0 = self.split_sample(sample)
+        with torch.no_grad(), self._autocast(next(self.parameters()).device):
+            return float(self.world_model.projection_rank(batch, stoch0, deter0))
+
     # ---------------------------------------------------------------------------- acting
     def initial_state(self, num_envs: int, device=None):
         """Zero (stoch, deter, prev_action) for ``num_envs`` environments."""
@@ -176,7 +191,7 @@ class Agent(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: dict, state, explore: bool = True):
-        r"""Filter the new observation and pick an action (SPEC §9 step 2).
+        r"""Filter the new observation and pick an action (Algorithm 1 step 2).
 
         Args:
             obs: env observations with a leading num_envs dimension (tensors on the device).

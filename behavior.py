@@ -1,4 +1,4 @@
-r"""Behaviour learning in imagination: actor, critic and their losses (paper §3, SPEC §5).
+r"""Behaviour learning in imagination: actor, critic and their losses (paper §3).
 
 From every posterior state of the replay batch (N = B·T starts) the actor imagines H = 15
 steps in the world model, without gradient. On the imagined trajectory:
@@ -13,7 +13,7 @@ steps in the world model, without gradient. On the imagined trajectory:
 
 γ = 1 − 1/333, λ = 0.95, η = 3e-4; v is the critic, v' the slow critic (an EMA of the critic,
 fraction 0.02 per update). The world model gets no gradient from the actor; it does get one
-from L_repval (SPEC §5.10, trap 8).
+from L_repval (paper §3).
 
 Shapes: N imagination starts, H horizon, F feature, A action size, B × T the replay batch.
 """
@@ -31,7 +31,7 @@ from networks import MLP
 
 def lambda_return(reward: torch.Tensor, cont: torch.Tensor, value: torch.Tensor,
                   gamma: float, lam: float) -> torch.Tensor:
-    r"""TD(λ) returns along an imagined trajectory (DreamerV3 §3, SPEC §5.3).
+    r"""TD(λ) returns along an imagined trajectory (DreamerV3 §3, paper §3).
 
         R_H = v_H,   R_k = r_{k+1} + γ c_{k+1} ((1 − λ) v_{k+1} + λ R_{k+1}),  k = H−1 … 0
 
@@ -58,7 +58,7 @@ def lambda_return(reward: torch.Tensor, cont: torch.Tensor, value: torch.Tensor,
 
 def replay_return(reward: torch.Tensor, is_terminal: torch.Tensor, is_last: torch.Tensor,
                   bootstrap: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
-    r"""λ-returns over real replay data for the replay value loss (SPEC §5.10).
+    r"""λ-returns over real replay data for the replay value loss (paper §3).
 
         R_{T−1} = b_{T−1}
         R_t = r_{t+1} + γ (1 − term_{t+1}) [(1 − λ_{t+1}) b_{t+1} + λ_{t+1} R_{t+1}],
@@ -83,7 +83,7 @@ def replay_return(reward: torch.Tensor, is_terminal: torch.Tensor, is_last: torc
 
 
 class ReturnNormalizer(nn.Module):
-    r"""Percentile return scale (DreamerV3 §3, SPEC §5.5).
+    r"""Percentile return scale (DreamerV3 §3, paper §3).
 
         low ← 0.99 low + 0.01 P5(R),  high ← 0.99 high + 0.01 P95(R)   (start 0, no bias fix)
         S = max(1, high − low)
@@ -112,7 +112,7 @@ class ReturnNormalizer(nn.Module):
 
 
 class ActorCritic(nn.Module):
-    r"""Actor π(a | f), critic v(f), slow critic v'(f), and the return normaliser (SPEC §5).
+    r"""Actor π(a | f), critic v(f), slow critic v'(f), and the return normaliser (paper §3).
 
     Args:
         feat_size: F; action_dim: A; discrete: one-hot actions instead of a bounded normal.
@@ -147,12 +147,12 @@ class ActorCritic(nn.Module):
 
     @torch.no_grad()
     def update_slow_critic(self):
-        r"""θ' ← f θ + (1 − f) θ' with f = 0.02, once per update before the losses (SPEC §5.9)."""
+        r"""θ' ← f θ + (1 − f) θ' with f = 0.02, once per update before the losses (paper §3)."""
         torch._foreach_lerp_(list(self.slow_critic.parameters()), list(self.critic.parameters()), self.slow_fraction)
 
     @torch.no_grad()
     def imagine(self, world_model, stoch: torch.Tensor, deter: torch.Tensor) -> dict:
-        r"""Roll out H steps of the prior from N start states, acting with π (SPEC §5.1–5.4).
+        r"""Roll out H steps of the prior from N start states, acting with π (paper §3).
 
         Runs without gradient, with the current world-model and actor weights. At each of the
         H + 1 states it predicts r_k, c_k (soft continue probability), v_k and v'_k; it returns
@@ -191,7 +191,7 @@ class ActorCritic(nn.Module):
                 "slow_value": self.value(feat, slow=True).mean(), "ret": ret, "weight": weight}
 
     def loss(self, traj: dict, scale: torch.Tensor, replay_feat: torch.Tensor, batch: dict):
-        r"""Actor, critic and replay-value losses (SPEC §5.6, §5.8, §5.10).
+        r"""Actor, critic and replay-value losses (paper §3).
 
         Args:
             traj: the output of ``imagine`` (all detached; imagination has no gradient).

@@ -1,12 +1,12 @@
 r"""Distributions and value transforms of DreamerV3 as used by R2-Dreamer (paper §2–3).
 
-* ``symlog`` / ``symexp``: the squashing used by the state encoder (SPEC §2).
+* ``symlog`` / ``symexp``: the squashing used by the state encoder (paper §2).
 * ``symexp_bins`` / ``twohot`` / ``TwoHot``: the 255-bin categorical that the reward and critic
-  heads predict (SPEC §4.3). The bins live in *raw* value space (their spacing is even in symlog
+  heads predict (paper §3). The bins live in *raw* value space (their spacing is even in symlog
   space), so targets are two-hot encoded without symlog and the expectation needs no symexp.
 * ``OneHotCategorical``: the 1 %-unimix categorical of the RSSM latents and of discrete actions,
-  sampled with the hard Gumbel-softmax straight-through estimator (SPEC §3.4).
-* ``BoundedNormal``: the continuous actor distribution (SPEC §5.7).
+  sampled with the hard Gumbel-softmax straight-through estimator (paper §2).
+* ``BoundedNormal``: the continuous actor distribution (paper §3).
 
 Shapes: K number of bins or classes; ``...`` any leading batch shape.
 """
@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
-    r"""symlog(x) = sign(x) · ln(1 + |x|)   (DreamerV3 §2, SPEC §2). Elementwise."""
+    r"""symlog(x) = sign(x) · ln(1 + |x|)   (DreamerV3 §2, paper §2). Elementwise."""
     return torch.sign(x) * torch.log1p(x.abs())
 
 
@@ -30,7 +30,7 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
 
 
 def symexp_bins(num: int = 255, low: float = -20.0, high: float = 20.0) -> torch.Tensor:
-    r"""The bin locations b_1 < … < b_num of the two-hot heads (SPEC §4.3).
+    r"""The bin locations b_1 < … < b_num of the two-hot heads (paper §3).
 
     b = symexp(linspace(low, high, num)), built so that the bins are exactly symmetric:
     the lower half is symexp of ``(num + 1) // 2`` points evenly spaced in [low, 0] and the upper
@@ -70,7 +70,7 @@ def twohot_parts(x: torch.Tensor, bins: torch.Tensor):
 
 
 def twohot(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
-    r"""Two-hot encode targets x over sorted ``bins`` in raw value space (SPEC §4.3).
+    r"""Two-hot encode targets x over sorted ``bins`` in raw value space (paper §3).
 
     With b_i ≤ x < b_{i+1}:  w_i = (b_{i+1} − x) / (b_{i+1} − b_i),  w_{i+1} = 1 − w_i,
     all other weights 0, so Σ_k w_k = 1 and Σ_k w_k b_k = x for x inside [b_1, b_K].
@@ -90,7 +90,7 @@ def twohot(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
 
 
 class TwoHot:
-    r"""Categorical over the symexp bins, read as a scalar prediction (SPEC §4.3, §5.8).
+    r"""Categorical over the symexp bins, read as a scalar prediction (paper §3).
 
     mean = Σ_k softmax(l)_k · b_k, with mirrored bins added pairwise (``mean``).
     log_prob(y) = Σ_k twohot(y)_k · log softmax(l)_k.
@@ -136,7 +136,7 @@ class TwoHot:
 
 
 class OneHotCategorical:
-    r"""Categorical with a uniform mixture, sampled straight-through (SPEC §3.4, §5.7).
+    r"""Categorical with a uniform mixture, sampled straight-through (paper §2).
 
     p = (1 − u) · softmax(l) + u / K with u = ``unimix`` (0.01);  log p is used as the logits.
     ``sample()`` draws the hard Gumbel-softmax with τ = 1: the forward value is
@@ -182,7 +182,7 @@ class OneHotCategorical:
 
 
 class BoundedNormal:
-    r"""Independent normal with a tanh-bounded mean, the continuous actor (SPEC §5.7).
+    r"""Independent normal with a tanh-bounded mean, the continuous actor (paper §3).
 
     The actor outputs 2A numbers [μ_raw, σ_raw]:
         mean = tanh(μ_raw),   std = (max − min) · σ(σ_raw + 2) + min,  std ∈ [0.1, 1.0].

@@ -1,4 +1,4 @@
-r"""Sequence replay with stored latents and latent write-back (paper §3, SPEC §8).
+r"""Sequence replay with stored latents and latent write-back (paper §3).
 
 Storage is a ring of L = capacity / num_envs time steps for each of the num_envs parallel
 environments: every field is one tensor of shape (L, num_envs, ...). Per environment step t it
@@ -10,9 +10,9 @@ uniformly among the slices that fit), which may cross episode boundaries (the RS
 is_first). Position 0 of a slice provides only the context latent; positions 1 … T are the
 training data, and the action fed to the RSSM with o_t is the stored a_{t−1}. After each update
 ``write_latents`` stores the fresh posteriors of positions 1 … T, so later slices that start there
-get a better context latent (official commit e29b7e5).
+get a better context latent (as the official code does).
 
-Persistence (so that a resumed run keeps its data; issue 5). With a ``directory``, every step is
+Persistence (so that a resumed run keeps its data). With a ``directory``, every step is
 also written to disk as it is collected: each ``chunk_steps`` steps of all envs become one
 compressed ``chunk-<first>-<end>.npz`` (global step indices, end exclusive) of the fields that
 never change after ``add`` (observations, action, reward, flags). The latents (z, h), which the

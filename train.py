@@ -1,9 +1,9 @@
-r"""Train R2-Dreamer: ``python train.py --task walker_walk`` (paper Algorithm 1, SPEC §9).
+r"""Train R2-Dreamer: ``python train.py --task walker_walk`` (paper Algorithm 1, Algorithm 1).
 
     initialise replay, world model, actor, critic (all from zero data)
     repeat until `steps` environment frames:
         act in every env with π on the filtered posterior; store (o_t, a_t, r_t, z_t, h_t)
-        every B·T·repeat/train_ratio frames (once 66 iterations are collected):
+        every B·T·repeat/train_ratio frames (once each env has more than T + 1 steps of frames):
             sample B × (T+1) slices; one update of the world model and the actor-critic
             write the fresh posteriors back into the replay
         at frame 0 and every `eval_every` frames: evaluate the greedy policy, checkpoint
@@ -35,7 +35,7 @@ import torch
 
 import checkpoint
 
-# Model sizes (SPEC §11). `debug` is a tiny model for tests and CPU smoke runs.
+# Model sizes (paper §4). `debug` is a tiny model for tests and CPU smoke runs.
 SIZES = {
     "debug": dict(deter=64, hidden=32, stoch=8, classes=4, blocks=4, depth=4, units=32),
     "12M": dict(deter=2048, hidden=256, stoch=32, classes=16, blocks=8, depth=16, units=256),
@@ -66,7 +66,7 @@ class Config:
     logdir: str = _field("", "run folder (default runs/<task>/<timestamp>)")
     device: str = _field("auto", "auto, cpu, cuda or cuda:N")
     envs: int = _field(16, "parallel training environments (separate processes)")
-    train_ratio: int = _field(512, "replayed steps per agent step (SPEC §9)")
+    train_ratio: int = _field(512, "replayed steps per agent step (Algorithm 1)")
     batch_size: int = _field(16, "B, replay sequences per update")
     batch_length: int = _field(64, "T, steps per replay sequence")
     action_repeat: int = _field(2, "frames per agent step")
@@ -75,11 +75,15 @@ class Config:
     eval_episodes: int = _field(10, "greedy episodes per evaluation")
     log_every: int = _field(5_000, "frames between train metric logs")
     replay_capacity: int = _field(500_000, "replay transitions kept (about 22 KB each at 12M)")
+    pretrain: int = _field(0, "updates at the first training iteration (then one per B·T·repeat/train_ratio frames)")
     lr: float = _field(4e-5, "LaProp learning rate (one for all modules)")
     warmup: int = _field(1000, "updates of linear learning-rate warm-up")
     horizon: int = _field(15, "imagination horizon H")
-    rep_loss: str = _field("r2", "representation loss: r2 (R2-Dreamer) or dreamer (DreamerV3 decoder baseline)",
-                           choices=("r2", "dreamer"))
+    rep_loss: str = _field("r2", "representation loss: r2 (R2-Dreamer), dreamer (DreamerV3's decoder), "
+                           "infonce (Dreamer-InfoNCE) or dreamerpro (DreamerPro)",
+                           choices=("r2", "dreamer", "infonce", "dreamerpro"))
+    augment: str = _field("none", "shift: train on images shifted by up to 3 px (the augmentation ablation)",
+                          choices=("none", "shift"))
     fast_render: bool = _field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     compile: bool | None = _field(None, "torch.compile the model (default: on for CUDA)")
     amp: bool | None = _field(None, "bf16 autocast for the update (default: on for CUDA)")
@@ -110,6 +114,8 @@ def check_config(cfg: Config) -> None:
     for name in positive:
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(cfg, name)}")
+    if cfg.pretrain < 0:
+        raise ConfigError(f"--pretrain must be 0 or more updates, got {cfg.pretrain}")
     if cfg.batch_size * cfg.batch_length < 2:
         raise ConfigError("--batch-size × --batch-length must be at least 2: the R2 correlation needs samples")
     if cfg.image_size % 16:
@@ -213,7 +219,7 @@ def seed_everything(seed: int) -> None:
 
 
 def replay_spec(obs_space: dict, action_dim: int, cfg: Config) -> dict:
-    """What the replay stores per step (SPEC §8): obs, action a_t, reward, flags and (z_t, h_t)."""
+    """What the replay stores per step (paper §3): obs, action a_t, reward, flags and (z_t, h_t)."""
     dtypes = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float32): torch.float32}
     spec = {key: (tuple(shape), dtypes[np.dtype(dtype)]) for key, (shape, dtype) in obs_space.items()}
     spec.update({"action": ((action_dim,), torch.float32), "reward": ((), torch.float32),
@@ -232,10 +238,11 @@ def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.dev
     amp = cfg.amp if cfg.amp is not None else device.type == "cuda"
     model = {name: getattr(cfg, name) for name in MODEL_FIELDS} | {"rep_loss": cfg.rep_loss}
     agent = Agent(obs_space, action_dim, model=model, lr=cfg.lr, warmup=cfg.warmup,
-                  horizon=cfg.horizon, amp=amp).to(device)
+                  horizon=cfg.horizon, amp=amp, augment=cfg.augment).to(device)
     compile_on = cfg.compile if cfg.compile is not None else device.type == "cuda"
     if compile_on:
-        agent.compile_steps()
+        from infra.compile import compile_agent
+        compile_agent(agent)
     return agent
 
 
@@ -289,7 +296,8 @@ class Progress:
     step: int = 0  # environment frames so far, action repeat included
     iteration: int = 0  # loop iterations: one agent step in every env
     episodes: int = 0  # finished training episodes
-    updates_due: float = 0.0  # updates owed to the train ratio (fractional)
+    training: bool = False  # the update schedule has started (``updates_due``)
+    last_update_frame: float = -1.0  # frame the train-ratio schedule last counted from (−1: not yet)
     next_eval: int = 0  # frame of the next evaluation and checkpoint
     next_log: int = 0  # frame of the next train-metrics record
     skips_in_a_row: int = 0  # consecutive updates skipped for a non-finite loss or gradient
@@ -343,7 +351,7 @@ def env_seed(cfg: Config, step: int) -> int:
 
 
 def evaluate(agent, env, episodes: int, device: torch.device, stop=None) -> dict | None:
-    r"""Mean return (and Meta-World success rate) of the greedy policy over ``episodes`` (SPEC §9).
+    r"""Mean return (and Meta-World success rate) of the greedy policy over ``episodes`` (Algorithm 1).
 
     Runs rounds of one episode per env; after its first is_last an env's later data is ignored.
     Returns None as soon as ``stop.signal`` is set (the run is being stopped).
@@ -486,15 +494,13 @@ def train(cfg: Config, agent, replay, train_envs, eval_envs, obs: dict, progress
                 p.episodes += 1
                 logger.write(p.step, {"episode/return": float(scores[index])})
                 scores[index] = 0.0
-            # Train once 66 iterations are collected, one update per frames_per_update frames.
-            if p.iteration > 65 and replay.can_sample(cfg.batch_length):
-                p.updates_due += new_frames / frames_per_update
-                while p.updates_due >= 1:
+            # Train once every env holds more than T + 1 steps' frames (see ``updates_due``).
+            if p.step // (cfg.envs * cfg.action_repeat) > cfg.batch_length + 1 and replay.can_sample(cfg.batch_length):
+                for _ in range(updates_due(p, frames_per_update, cfg.pretrain)):
                     sample = replay.sample(cfg.batch_size, cfg.batch_length)
                     batch = {name: value.to(device, non_blocking=True) for name, value in sample.items()}
                     log_now = p.step >= p.next_log
-                    metrics, stoch, deter = agent.update(batch, with_rank=log_now)
-                    p.updates_due -= 1
+                    metrics, stoch, deter = agent.update(batch)
                     if metrics["opt/finite"]:
                         replay.write_latents(sample, stoch, deter)
                         p.skips_in_a_row = 0
@@ -504,6 +510,8 @@ def train(cfg: Config, agent, replay, train_envs, eval_envs, obs: dict, progress
                         if p.skips_in_a_row >= cfg.max_skips:
                             raise non_finite_stop(sample, logdir, p, int(agent.updates))
                     if log_now:
+                        if cfg.rep_loss in ("r2", "infonce"):  # the collapse monitor, on this batch
+                            metrics[f"wm/{cfg.rep_loss}/effective_rank"] = agent.projection_rank(batch)
                         logger.write(p.step, {f"train/{k}": v for k, v in metrics.items()}
                                      | {"opt/updates": int(agent.updates), "opt/skipped": int(agent.skipped)})
                         while p.next_log <= p.step:
@@ -513,6 +521,25 @@ def train(cfg: Config, agent, replay, train_envs, eval_envs, obs: dict, progress
     logger.progress(p.step, int(agent.updates), force=True)
     print(file=sys.stderr)
     return result
+
+
+def updates_due(progress: Progress, frames_per_update: float, pretrain: int = 0) -> int:
+    r"""How many updates this iteration owes the train ratio (Algorithm 1; the official schedule).
+
+    Called on every iteration once training has started: the first such iteration does
+    ``pretrain`` updates (0 in the paper's runs), the next one 1, and from then on one per
+    ``frames_per_update`` = B·T·repeat / train_ratio frames collected since (4 frames: 8 updates
+    per iteration of 16 envs × 2 frames), counted like DreamerV3's ``Every``.
+    """
+    if not progress.training:
+        progress.training = True
+        return pretrain
+    if progress.last_update_frame < 0:
+        progress.last_update_frame = float(progress.step)
+        return 1
+    count = int((progress.step - progress.last_update_frame) / frames_per_update)
+    progress.last_update_frame += count * frames_per_update
+    return count
 
 
 def non_finite_stop(sample: dict, logdir: Path, progress: Progress, updates: int) -> NonFiniteUpdates:

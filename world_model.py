@@ -1,4 +1,4 @@
-r"""The R2-Dreamer world model and its loss (paper §3, SPEC §4).
+r"""The R2-Dreamer world model and its loss (paper §3).
 
     e_t = f_o(o_t)                       encoder (CNN for images, symlog-MLP for states)
     h_t, z_t, ẑ_t                        RSSM posterior and prior (rssm.py)
@@ -10,7 +10,7 @@ r"""The R2-Dreamer world model and its loss (paper §3, SPEC §4).
 
 There is no image decoder: L_R2 (r2_loss.py) between P f_t and sg(e_t) takes the place of
 DreamerV3's reconstruction term. Every term is a plain mean over all B·T steps, without
-masking at episode starts (SPEC §4.5).
+masking at episode starts (paper §3).
 
 Shapes: B batch, T time, N = B·T, E embedding, F feature, S × K latents, A actions.
 """
@@ -22,14 +22,19 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from distributions import TwoHot, symexp_bins, symlog
+from baselines.dreamerpro import DreamerProHead
+from baselines.infonce import infonce_loss
 from networks import ConvDecoder, ConvEncoder, MLP, MLPEncoder, Projector
-from r2_loss import redundancy_reduction_loss
+from r2_loss import effective_rank, redundancy_reduction_loss
 from rssm import RSSM, kl_loss
+
+# R2-Dreamer and the agents the paper compares it with (paper §4): they differ only in this term.
+REP_LOSSES = ("r2", "dreamer", "infonce", "dreamerpro")
 
 
 class Encoder(nn.Module):
     r"""e_t = f_o(o_t): the CNN embedding of ``image``, the MLP embedding of ``state``, or both
-    concatenated (SPEC §2). Shapes: dict of (B, T, ...) → (B, T, E)."""
+    concatenated (paper §2). Shapes: dict of (B, T, ...) → (B, T, E)."""
 
     def __init__(self, obs_space: dict, depth: int, units: int):
         super().__init__()
@@ -70,8 +75,10 @@ class WorldModel(nn.Module):
                  units: int = 256, unimix: float = 0.01, free_nats: float = 1.0,
                  r2_lambda: float = 5e-4, bins: int = 255, rep_loss: str = "r2"):
         super().__init__()
-        if rep_loss not in ("r2", "dreamer"):
-            raise ValueError(f"unknown rep_loss {rep_loss!r}: use 'r2' or 'dreamer'")
+        if rep_loss not in REP_LOSSES:
+            raise ValueError(f"unknown rep_loss {rep_loss!r}: use one of {', '.join(REP_LOSSES)}")
+        if rep_loss == "dreamerpro" and "image" not in obs_space:
+            raise ValueError("rep_loss 'dreamerpro' augments images: it needs image observations (--obs pixels)")
         self.free_nats, self.r2_lambda, self.rep_loss = free_nats, r2_lambda, rep_loss
         self.encoder = Encoder(obs_space, depth, units)
         embed = self.encoder.out_features
@@ -79,8 +86,10 @@ class WorldModel(nn.Module):
         feat = self.rssm.feat_size
         self.reward = MLP(feat, units, 1, bins, outscale=0.0)  # starts predicting exactly 0
         self.cont = MLP(feat, units, 1, 1, outscale=1.0)
-        if rep_loss == "r2":
+        if rep_loss in ("r2", "infonce"):  # both compare P f_t with sg(e_t)
             self.projector = Projector(feat, embed)
+        elif rep_loss == "dreamerpro":  # prototypes, projections and EMA targets
+            self.dreamerpro = DreamerProHead(self.encoder, embed, feat)
         else:  # the DreamerV3 baseline: a decoder (and a symlog-MSE state head) instead of P
             self.decoder = ConvDecoder(stoch * classes, deter, blocks, units, depth,
                                        image_size=obs_space["image"][0][0]) if "image" in obs_space else None
@@ -96,20 +105,35 @@ class WorldModel(nn.Module):
         return torch.sigmoid(self.cont(feat).squeeze(-1).float())
 
     def representation_loss(self, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
-                            with_rank: bool = False):
-        r"""The term that keeps the latent informative: L_R2 (default) or the decoder's NLL.
+                            context: tuple):
+        r"""The term that keeps the latent informative: L_R2 (default) or a baseline's (paper §4).
 
-        r2:       L_R2 = redundancy_reduction_loss(P f_t, sg(e_t)) over all N = B·T samples
-        dreamer:  L_image = Σ_pixels (x̂_t − o_t/255)²  and/or  L_state = Σ (x̂_t − symlog s_t)²,
-                  means over B·T (SPEC §12; the DreamerV3 baseline)
+        r2:          L_R2 = redundancy_reduction_loss(P f_t, sg(e_t)) over all N = B·T samples
+        infonce:     L_InfoNCE = baselines.infonce.infonce_loss(P f_t, sg(e_t))
+        dreamerpro:  L_swav, L_temp, L_norm on two shifted views (baselines/dreamerpro.py)
+        dreamer:     L_image = Σ_pixels (x̂_t − o_t/255)²  and/or  L_state = Σ (x̂_t − symlog s_t)²,
+                     means over B·T (the DreamerV3 decoder)
 
-        Returns: losses dict ({"r2"} or {"image", "state"}) and metrics dict.
+        Returns: losses dict (names as in ``Agent.scales``) and metrics dict.
         """
+        flat_feat, flat_embed = feat.reshape(-1, feat.shape[-1]), embed.reshape(-1, embed.shape[-1])  # (N, F), (N, E)
         if self.rep_loss == "r2":
-            flat_feat = feat.reshape(-1, feat.shape[-1])  # (N, F)
-            r2, metrics = redundancy_reduction_loss(
-                self.projector(flat_feat), embed.reshape(-1, embed.shape[-1]), self.r2_lambda, with_rank)
+            r2, metrics = redundancy_reduction_loss(self.projector(flat_feat), flat_embed, self.r2_lambda)
             return {"r2": r2}, {f"r2/{k}": v for k, v in metrics.items()}
+        if self.rep_loss == "infonce":
+            loss, metrics = infonce_loss(self.projector(flat_feat), flat_embed)
+            return {"infonce": loss}, {f"infonce/{k}": v for k, v in metrics.items()}
+        if self.rep_loss == "dreamerpro":
+            # A second pass on two shifted views of the batch (2B sequences), from the same context.
+            views = self.dreamerpro.augment({k: batch[k] for k in ("image", "state", "prev_action", "is_first")
+                                             if k in batch})
+            embed_aug = self.encoder(views)  # (2B, T, E)
+            stoch0, deter0 = context
+            post_aug = self.rssm.observe(embed_aug, views["prev_action"], views["is_first"],
+                                         stoch0.repeat(2, 1, 1), deter0.repeat(2, 1))
+            feat_aug = self.rssm.feature(post_aug["stoch"], post_aug["deter"])  # (2B, T, F)
+            losses, metrics = self.dreamerpro.losses(views, embed_aug, feat_aug)
+            return losses, {f"dreamerpro/{k}": v for k, v in metrics.items()}
         losses = {}
         if self.decoder is not None:
             recon = self.decoder(post["stoch"].flatten(-2), post["deter"])  # (B, T, H, W, 3)
@@ -120,8 +144,20 @@ class WorldModel(nn.Module):
             losses["state"] = (pred - symlog(batch["state"].float())).square().sum(-1).mean()
         return losses, {}
 
-    def loss(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor, with_rank: bool = False):
-        r"""World-model losses on one replay batch (SPEC §4; scales are applied by the caller).
+    @torch.no_grad()
+    def projection_rank(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor) -> torch.Tensor:
+        r"""Effective rank of the projected latents P f_t on a batch (the collapse monitor, paper §2).
+
+        A no-grad forward pass (encoder, posterior, projector) for the updates that are logged.
+        Returns a scalar tensor; only for the agents with a projector (r2, infonce).
+        """
+        embed = self.encoder(batch)
+        post = self.rssm.observe(embed, batch["prev_action"], batch["is_first"], stoch, deter)
+        feat = self.rssm.feature(post["stoch"], post["deter"])
+        return effective_rank(self.projector(feat.reshape(-1, feat.shape[-1])))
+
+    def loss(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor):
+        r"""World-model losses on one replay batch (paper §3; scales are applied by the caller).
 
             L_dyn, L_rep = kl_loss(q, p)                                   (free bits 1 nat)
             L_R2  = redundancy_reduction_loss(P f, sg(e))   over all N = B·T samples
@@ -137,13 +173,13 @@ class WorldModel(nn.Module):
                 decoder baseline), reward, cont.
             metrics: dict name → scalar tensor (detached).
             post: dict stoch (B, T, S, K), deter (B, T, D), feat (B, T, F) — *not* detached:
-                the replay value loss backpropagates through ``feat`` (SPEC §5.10).
+                the replay value loss backpropagates through ``feat`` (paper §3).
         """
         embed = self.encoder(batch)  # (B, T, E)
         post = self.rssm.observe(embed, batch["prev_action"], batch["is_first"], stoch, deter)
         feat = self.rssm.feature(post["stoch"], post["deter"])  # (B, T, F)
         dyn, rep = kl_loss(post["post_logits"], post["prior_logits"], self.free_nats)  # (B, T)
-        rep_losses, rep_metrics = self.representation_loss(batch, post, feat, embed, with_rank)
+        rep_losses, rep_metrics = self.representation_loss(batch, post, feat, embed, (stoch, deter))
         reward_nll = -self.reward_dist(feat).log_prob(batch["reward"].float())  # (B, T)
         cont_target = 1.0 - batch["is_terminal"].float()
         cont_nll = F.binary_cross_entropy_with_logits(

@@ -1,5 +1,5 @@
 """Tests of agent.py: the official parameter counts, a one-update smoke test at the debug size,
-the update's data convention, the NaN guard and acting (SPEC §4.5, §7.6, §11)."""
+the update's data convention, the NaN guard and acting (paper §3)."""
 
 import math
 
@@ -65,7 +65,7 @@ def test_smoke_one_update_at_debug_size():
     replay = random_replay(agent)
     sample = replay.sample(B, T)
     before = snapshot(agent)
-    metrics, stoch, deter = agent.update(sample, with_rank=True)
+    metrics, stoch, deter = agent.update(sample)
     assert int(agent.updates) == 1 and int(agent.skipped) == 0
     assert metrics["opt/finite"] == 1.0
     assert all(math.isfinite(v) for v in metrics.values()), {k: v for k, v in metrics.items() if not math.isfinite(v)}
@@ -96,9 +96,9 @@ def test_update_feeds_stored_previous_action_and_context_latent(monkeypatch):
     seen = {}
     original = agent.world_model.loss
 
-    def capture(batch, stoch, deter, with_rank=False):
+    def capture(batch, stoch, deter):
         seen.update(batch=batch, stoch=stoch, deter=deter)
-        return original(batch, stoch, deter, with_rank)
+        return original(batch, stoch, deter)
 
     monkeypatch.setattr(agent.world_model, "loss", capture)
     agent.update(sample)
@@ -191,3 +191,58 @@ def test_smoke_update_under_bf16_autocast():
     metrics, stoch, deter = agent.update(replay.sample(B, T))
     assert metrics["opt/finite"] == 1.0 and int(agent.updates) == 1
     assert all(p.dtype == torch.float32 for p in agent.parameters())
+
+
+# ------------------------------------------------------------------------------ baselines
+def test_parameter_counts_of_the_baselines_equal_the_official_ones():
+    """Dreamer-InfoNCE has R2-Dreamer's projector and count; DreamerPro trains its prototypes and
+    two small projections instead (its EMA encoder and projection are not trained, not counted)."""
+    obs = {"image": ((64, 64, 3), torch.uint8)}
+    with torch.device("meta"):
+        infonce = Agent(obs_space=obs, action_dim=6, model={"rep_loss": "infonce"}).parameter_counts()
+        dreamerpro = Agent(obs_space=obs, action_dim=6, model={"rep_loss": "dreamerpro"})
+    assert infonce["total"] == 11_843_595 and infonce["projector"] == 2_621_440
+    counts = dreamerpro.parameter_counts()
+    assert counts["total"] == 9_416_907 and "projector" not in counts
+    assert counts["dreamerpro"] == 2500 * 32 + (1024 * 32 + 32) + (2560 * 32 + 32)
+    assert sum(p.numel() for p in dreamerpro.trained) == 9_416_907  # what the optimiser steps
+
+
+@pytest.mark.parametrize("rep_loss", ["dreamer", "infonce", "dreamerpro"])
+def test_baseline_agents_update_with_their_own_loss_terms(rep_loss):
+    torch.manual_seed(0)
+    agent = Agent(OBS, A, model={**DEBUG, "rep_loss": rep_loss})
+    replay = random_replay(agent)
+    sample = replay.sample(B, T)
+    before = snapshot(agent)
+    prototypes = agent.world_model.dreamerpro.prototypes.detach().clone() if rep_loss == "dreamerpro" else None
+    metrics, _, _ = agent.update(sample)
+    expected = {"dreamer": {"image"}, "infonce": {"infonce"}, "dreamerpro": {"swav", "temp", "norm"}}[rep_loss]
+    assert expected <= set(agent.scales) and "r2" not in agent.scales
+    assert all(math.isfinite(metrics[f"loss/{name}"]) for name in agent.scales)
+    assert metrics["opt/finite"] == 1.0
+    assert any(not torch.equal(b, p) for b, p in zip(before, agent.trained))
+    if rep_loss == "dreamerpro":  # frozen prototypes: only the renormalisation before the losses
+        head = agent.world_model.dreamerpro
+        torch.testing.assert_close(head.prototypes, F.normalize(prototypes, dim=-1), rtol=0, atol=1e-7)
+        assert int(head.ema_updates) == 1
+        ema = {id(p) for p in head.ema_encoder.parameters()} | {id(p) for p in head.ema_obs_proj.parameters()}
+        assert not ema & {id(p) for p in agent.trained}
+        for ema_p, online_p in zip(head.ema_encoder.parameters(), agent.world_model.encoder.parameters()):
+            assert not torch.equal(ema_p, online_p)  # copied before the step, then the encoder moved
+
+
+def test_augment_shift_trains_on_one_integer_shift_per_sequence():
+    from baselines.augment import translate
+    agent = make_agent(augment="shift")
+    sample = random_replay(agent).sample(B, T)
+    torch.manual_seed(5)
+    batch, _, _ = agent.split_sample(sample)
+    images = sample["image"][:, 1:]
+    for b in range(B):
+        shifts = [(dy, dx) for dy in range(-3, 4) for dx in range(-3, 4)
+                  if torch.equal(translate(images[b:b + 1], torch.tensor([[dy, dx]]))[0], batch["image"][b])]
+        assert shifts, f"sequence {b} is not one shift of its images"
+    assert not torch.equal(batch["image"], images)  # 7×7 shifts: B sequences all unshifted is ~1e-7
+    plain, _, _ = make_agent().split_sample(sample)
+    assert torch.equal(plain["image"], images)

@@ -1,5 +1,5 @@
 """Tests of behavior.py: returns against Python loops, the return normaliser, the signs of the
-actor and critic losses, imagination and the slow critic (SPEC §5)."""
+actor and critic losses, imagination and the slow critic (paper §3)."""
 
 import math
 
@@ -64,7 +64,7 @@ def test_lambda_return_limits():
 
 
 def naive_replay_return(reward, term, last, boot, gamma, lam):
-    """SPEC §5.10 by a loop: R_{T−1} = b_{T−1},
+    """paper §3 by a loop: R_{T−1} = b_{T−1},
     R_t = r_{t+1} + γ(1−term_{t+1})[(1 − λ(1−last_{t+1})) b_{t+1} + λ(1−last_{t+1}) R_{t+1}]."""
     out = []
     for r, te, la, b in zip(reward.tolist(), term.float().tolist(), last.float().tolist(), boot.tolist()):

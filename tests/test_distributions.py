@@ -1,4 +1,4 @@
-"""Tests of distributions.py against hand-written formulas and the properties SPEC §3.4, §4.3, §5.7 state."""
+"""Tests of distributions.py against hand-written formulas and the properties paper §2 state."""
 
 import math
 

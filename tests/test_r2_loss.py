@@ -1,11 +1,11 @@
-"""Tests of r2_loss.py against the Barlow-Twins formula of SPEC §4.2 written with explicit loops."""
+"""Tests of r2_loss.py against the Barlow-Twins formula of paper §2 written with explicit loops."""
 
 import math
 
 import pytest
 import torch
 
-from r2_loss import cross_correlation, redundancy_reduction_loss
+from r2_loss import cross_correlation, effective_rank, redundancy_reduction_loss
 
 
 def naive_cross_correlation(z, e):
@@ -74,7 +74,7 @@ def test_no_gradient_reaches_the_embedding_side():
 def test_metrics_match_the_correlation_matrix():
     z, e = correlated_pair(num=50, size=5, seed=4)
     corr = naive_cross_correlation(z, e)
-    _, metrics = redundancy_reduction_loss(z, e, with_rank=False)
+    _, metrics = redundancy_reduction_loss(z, e)
     size = corr.shape[0]
     assert metrics["diag_mean"].item() == pytest.approx(sum(corr[i, i].item() for i in range(size)) / size, abs=1e-5)
     _, _, off = naive_loss(corr, 0)
@@ -95,14 +95,12 @@ def test_effective_rank_one_for_rank_one_and_full_for_whitened():
     num, size = 256, 16
     direction = torch.randn(size)
     rank_one = torch.randn(num, 1) * direction + 5.0 + 1e-6 * torch.randn(num, size)
-    _, metrics = redundancy_reduction_loss(rank_one, torch.randn(num, size))
-    assert metrics["effective_rank"].item() == pytest.approx(1.0, abs=0.05)
+    assert effective_rank(rank_one).item() == pytest.approx(1.0, abs=0.05)
 
     centred = torch.randn(num, size)
     centred = centred - centred.mean(0)
     whitened, _ = torch.linalg.qr(centred)  # orthonormal, zero-mean columns: equal singular values
-    _, metrics = redundancy_reduction_loss(whitened * 3.0, torch.randn(num, size))
-    assert metrics["effective_rank"].item() == pytest.approx(size, rel=1e-3)
+    assert effective_rank(whitened * 3.0).item() == pytest.approx(size, rel=1e-3)
 
 
 def test_fewer_than_two_samples_fail():
@@ -118,8 +116,8 @@ def test_loss_is_float32_under_bfloat16_autocast():
     torch.manual_seed(0)
     e = torch.randn(512, 256)
     z = (e + 0.05 * torch.randn(512, 256)).requires_grad_()
-    reference, _ = redundancy_reduction_loss(z.detach().double(), e.double(), with_rank=False)
+    reference, _ = redundancy_reduction_loss(z.detach().double(), e.double())
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        loss, _ = redundancy_reduction_loss(z @ torch.eye(256), e, with_rank=False)  # z in bf16, as a projector gives it
+        loss, _ = redundancy_reduction_loss(z @ torch.eye(256), e)  # z in bf16, as a projector gives it
     assert loss.dtype == torch.float32
     assert abs(loss.item() - reference.item()) <= 1e-4 * reference.item()

@@ -1,4 +1,4 @@
-"""Tests of replay.py: slice alignment, the ring's wrap-around, latent write-back (SPEC §8)."""
+"""Tests of replay.py: slice alignment, the ring's wrap-around, latent write-back (paper §3)."""
 
 import numpy as np
 import pytest
@@ -125,7 +125,7 @@ def test_bytes_per_step():
     full = spec(stoch=(32, 16), deter=2048, action=6, image=(64, 64, 3))
     expected = 64 * 64 * 3 * 1 + 6 * 4 + 4 + 3 * 1 + 32 * 16 * 4 + 2048 * 4
     assert Replay.bytes_per_step(full) == expected
-    assert 64 * 64 * 3 + 2048 * 4 + 32 * 16 * 4 == 22528  # ≈ 22 KB: image, h, z (SPEC §8)
+    assert 64 * 64 * 3 + 2048 * 4 + 32 * 16 * 4 == 22528  # ≈ 22 KB: image, h, z (paper §3)
 
 
 def test_capacity_checks():

@@ -159,3 +159,50 @@ def test_end_to_end_learning_beats_random_policy(tmp_path):
     result = train.main(cfg)
     print(f"random {random_return:.1f}, learned {result['eval/return']:.1f}")
     assert result["eval/return"] > random_return + 20, (random_return, result)
+
+
+def official_schedule(iterations, envs, repeat, batch_size, batch_length, train_ratio, pretrain=0):
+    """Updates per loop iteration in the official trainer, written out: frames are counted
+    before each env step, training starts once frames // (envs·repeat) > T + 1; that iteration
+    does ``pretrain`` updates (a Once), then DreamerV3's Every(B·T·repeat/ratio) counts them."""
+    every = batch_size * batch_length / train_ratio * repeat
+    step, started, last, counts = 0, False, None, []
+    for iteration in range(1, iterations + 1):
+        if iteration > 1:
+            step += envs * repeat  # no episode ends within this short run
+        count = 0
+        if step // (envs * repeat) > batch_length + 1:
+            if not started:
+                started, count = True, pretrain
+            elif last is None:
+                last, count = step, 1
+            else:
+                count = int((step - last) / every)
+                last += every * count
+        counts.append(count)
+    return counts
+
+
+def test_update_schedule_matches_the_official_trainer(tmp_path, monkeypatch):
+    """The number of updates at each of the first iterations of a real run equals the official
+    schedule (start after T + 1 steps' frames per env, then 0, 1, and one per 8 frames)."""
+    cfg = small_config(tmp_path, steps=120, envs=2, eval_every=10_000, log_every=10_000)
+    calls = []
+    real = train.updates_due
+
+    def recording(progress, *args):
+        count = real(progress, *args)
+        calls.append((progress.iteration, count))
+        return count
+
+    monkeypatch.setattr(train, "updates_due", recording)
+    train.main(cfg)
+    iterations = 120 // 4 + 1  # 4 frames an iteration after the reset iteration
+    expected = official_schedule(iterations, envs=2, repeat=2, batch_size=4, batch_length=8, train_ratio=8)
+    ours = [0] * iterations
+    for iteration, count in calls:
+        ours[iteration - 1] = count
+    assert expected[:11] == [0] * 11 and expected[11] == 1 and sum(expected) > 5  # the schedule's shape
+    assert ours == expected
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert state["agent"]["updates"] == sum(expected)

@@ -1,4 +1,4 @@
-"""Tests of world_model.py: the five losses, the zero-init heads, and where the R2 gradient goes (SPEC §4)."""
+"""Tests of world_model.py: the five losses, the zero-init heads, and where the R2 gradient goes (paper §3)."""
 
 import pytest
 import torch
@@ -39,14 +39,17 @@ def context(model):
 
 def test_loss_returns_the_five_named_finite_losses_and_shapes():
     model = make_model()
-    losses, metrics, post = model.loss(make_batch(), *context(model), with_rank=True)
+    batch = make_batch()
+    losses, metrics, post = model.loss(batch, *context(model))
     assert set(losses) == {"dyn", "rep", "r2", "reward", "cont"}
     for name, value in losses.items():
         assert value.shape == () and torch.isfinite(value), name
     assert losses["dyn"] >= 1.0 and losses["rep"] >= 1.0  # free bits
     for name, value in metrics.items():
         assert torch.isfinite(value).all() and not value.requires_grad, name
-    assert "r2/effective_rank" in metrics and "r2/diag_mean" in metrics
+    assert "r2/diag_mean" in metrics and "r2/offdiag_sq" in metrics
+    rank = model.projection_rank(batch, *context(model))  # the collapse monitor, asked for separately
+    assert 1.0 <= rank.item() <= model.encoder.out_features and not rank.requires_grad
     assert post["stoch"].shape == (B, T, 4, 4) and post["deter"].shape == (B, T, 32)
     assert post["feat"].shape == (B, T, 4 * 4 + 32) and post["feat"].requires_grad  # not detached (repval)
 
@@ -147,7 +150,7 @@ def test_projector_maps_features_to_embedding_size():
 
 
 def test_decoder_baseline_replaces_r2_with_the_reconstruction_loss():
-    """The ``rep_loss="dreamer"`` baseline (SPEC §12): Σ_pixels (x̂ − o/255)², mean over B·T."""
+    """The ``rep_loss="dreamer"`` baseline (paper §4): Σ_pixels (x̂ − o/255)², mean over B·T."""
     model = WorldModel({"image": ((16, 16, 3), torch.uint8)}, A, rep_loss="dreamer", **SIZES)
     batch = make_batch(seed=6)
     torch.manual_seed(3)
