@@ -115,13 +115,23 @@ def select_backend() -> str:
     return os.environ["MUJOCO_GL"]
 
 
+_EGL_CHECKED = []  # [True] once an EGL display was seen to work in this process
+
+
 def check_renderer() -> None:
-    """Raise a one-line RuntimeError naming the packages when rendering is disabled."""
-    if os.environ.get("MUJOCO_GL", "").lower() in _DISABLED:
+    """Before an env's first render: raise a one-line RuntimeError naming the packages when
+    rendering is disabled, or when ``MUJOCO_GL=egl`` but no EGL display initialises (checked
+    here because MuJoCo's renderer, failing half-built, prints tracebacks when collected)."""
+    backend = os.environ.get("MUJOCO_GL", "").lower()
+    if backend in _DISABLED:
         raise RuntimeError(
             "MuJoCo rendering is disabled (MUJOCO_GL=disable: no headless OpenGL backend "
             f"works): install EGL (`{GL_PACKAGES['egl']}`, used with MUJOCO_GL=egl) or OSMesa "
             f"(`{GL_PACKAGES['osmesa']}`, MUJOCO_GL=osmesa), or use --obs state")
+    if backend == "egl" and not _EGL_CHECKED:
+        if not egl_works():
+            raise render_error(RuntimeError("no EGL display initialises"))
+        _EGL_CHECKED.append(True)
 
 
 def render_error(exc: BaseException) -> RuntimeError:

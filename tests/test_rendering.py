@@ -17,10 +17,12 @@ from infra import rendering
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run_script(source):
-    """Run ``source`` in a fresh Python at the repository root with MUJOCO_GL unset."""
+def run_script(source, **extra_environ):
+    """Run ``source`` in a fresh Python at the repository root with MUJOCO_GL unset (unless
+    ``extra_environ`` sets it)."""
     environ = {key: value for key, value in os.environ.items()
                if key not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    environ.update(extra_environ)
     return subprocess.run([sys.executable, "-c", textwrap.dedent(source)], cwd=ROOT,
                           env=environ, capture_output=True, text=True, timeout=300)
 
@@ -131,3 +133,20 @@ def test_egl_probe_leaves_a_display_in_use_alone():
     metaworld = envs.make_env("mw_reach", 0)
     assert metaworld.reset()["image"].shape == (64, 64, 3)
     dmc.close(), metaworld.close()
+
+
+@pytest.mark.parametrize("task", ["walker_walk", "mw_reach"])
+def test_broken_egl_is_one_line_and_nothing_else(task):
+    """MUJOCO_GL=egl on a machine whose EGL has no driver (no vendor library): the first
+    render raises one line naming the packages, and nothing else is printed (a half-built
+    MuJoCo renderer would print tracebacks when collected)."""
+    result = run_script(f"""
+        import envs
+        try:
+            envs.make_env({task!r}, 0).reset()
+        except RuntimeError as error:
+            print(error)
+    """, MUJOCO_GL="egl", __EGL_VENDOR_LIBRARY_FILENAMES="/nonexistent.json")
+    assert result.returncode == 0 and result.stderr == ""
+    [line] = result.stdout.splitlines()
+    assert "MUJOCO_GL='egl'" in line and "apt-get install libegl1 libgl1" in line
