@@ -126,6 +126,10 @@ def test_figure_panels_bands_and_references(tmp_path):
     assert list(lines[2].get_ydata()) == [15.0, 30.0]
     assert len(axes["walker_walk (state)"].get_lines()) == 2  # proprio: DreamerV3 only
     assert len(axes["mw_reach"].get_lines()) == 1  # no Meta-World reference
+    # --xlim runs: each reference up to its first bin at or past the runs' last frame (10k here)
+    cropped = plot.make_figure(panels, plot.read_reference(), plot.REFERENCE_METHODS, xlim="runs")
+    [walker] = [axis for axis in cropped.axes if axis.get_title() == "walker_walk"]
+    assert [list(line.get_xdata()) for line in walker.get_lines()] == [[10_000], [0, 20_000], [0, 10_000]]
     labels = [text.get_text() for text in fig.legends[0].get_texts()]
     assert labels == ["R2-Dreamer (this code)", "DreamerV3 (published)", "DrQ-v2 (published)"]
     # another metric: no reference band (the published curves are returns)
@@ -137,7 +141,7 @@ def test_figure_panels_bands_and_references(tmp_path):
     assert len(axis.get_lines()) == 1 and axis.get_ylabel() == "train/loss/r2"
 
 
-def test_agents_are_grouped_by_rep_loss(tmp_path):
+def test_agents_are_grouped_by_rep_loss_and_odd_seeds_are_named(tmp_path, capsys):
     make_run(tmp_path / "a/seed0", "cheetah_run", {0: 1.0}, rep_loss="r2")
     make_run(tmp_path / "b/seed0", "cheetah_run", {0: 3.0}, rep_loss="dreamer")
     make_run(tmp_path / "b/seed1", "cheetah_run", {0: 5.0}, rep_loss="dreamer", seed=1)
@@ -145,6 +149,15 @@ def test_agents_are_grouped_by_rep_loss(tmp_path):
     groups = panels[("cheetah_run", "pixels")]
     assert list(groups) == ["r2", "dreamer"]  # R2-Dreamer first
     assert plot.final_score(groups["dreamer"].seeds).mean == 4.0
+    assert capsys.readouterr().err == ""
+    run = make_run(tmp_path / "b/seed2", "cheetah_run", {0: 7.0}, rep_loss="dreamer", seed=1)
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "size": "12M"}))
+    plot.group_runs(plot.load_runs([tmp_path]), None, 0)
+    assert capsys.readouterr().err.splitlines() == [
+        "warning: the runs of cheetah_run (pixels, dreamer) differ in size (12M, debug): plotted as seeds of one "
+        "agent all the same",
+        "warning: cheetah_run (pixels, dreamer): seed 1 appears in more than one run folder"]
 
 
 # ------------------------------------------------------------------------------------ command line

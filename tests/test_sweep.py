@@ -156,6 +156,7 @@ def test_tasks_list_without_rendering():
     (["--tasks", "walker_walk", "--seeds", "0", "--dry-run", "--", "--bogus"], "unrecognized arguments: --bogus"),
     (["--tasks", "walker_walk", "--seeds", "0", "--dry-run", "--", "--steps", "-5"], "--steps must be a positive"),
     (["--seeds", "0", "--dry-run"], "the following arguments are required: --tasks"),
+    (["--tasks", "walker_walk", "--seeds", "0", "--local", "1", "--time", "2"], "leaves no time before the checkpoint"),
     (["--tasks", "walker_walk", "--seeds", "0", "--dry-run", "--suite", "a/b"], "--suite must be a plain folder"),
 ])
 def test_bad_input_is_one_error_line_and_exit_code_2(args, message, tmp_path):

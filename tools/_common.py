@@ -148,11 +148,11 @@ def is_finished(run: Path, steps: int) -> bool:
 def no_rendering():
     """Within the block ``MUJOCO_GL`` is ``disable`` (when unset), then put back as it was.
 
-    ``import envs`` picks MuJoCo's headless OpenGL backend at import time when ``MUJOCO_GL`` is
-    unset: it loads libEGL, initialises (then terminates) an EGL display and sets ``MUJOCO_GL``
-    for the process and its children; dm_control does the like when it is imported. A tool
-    that only reads task lists or checks a config should do none of that, and the training
-    runs it starts must choose their backend themselves.
+    A tool that only reads task lists or checks a config must not touch rendering, and the
+    training runs it starts must choose their OpenGL backend themselves. With
+    ``MUJOCO_GL=disable`` nothing imported in the block (``envs``, or dm_control when a task name
+    outside ``envs.TASKS`` is looked up) loads an OpenGL library or probes for a display, and
+    no ``MUJOCO_GL`` chosen here leaks into the environment of the jobs.
     """
     saved = os.environ.get("MUJOCO_GL")
     os.environ["MUJOCO_GL"] = saved or "disable"

@@ -259,7 +259,8 @@ def agent_order(agent: str):
 def check_group(group: Group) -> None:
     """Warn when the seeds of a group differ in a setting other than seed/logistics, or repeat a seed."""
     configs = [run.config for run in group.runs]
-    names = sorted({name for config in configs for name in config} - SEED_FIELDS)
+    # settings every run records (a run from before a setting existed does not record it)
+    names = sorted(set.intersection(*(set(config) for config in configs)) - SEED_FIELDS)
     differ = [name for name in names if len({repr(config.get(name)) for config in configs}) > 1]
     label = f"{group.task} ({group.obs}, {group.agent})"
     if differ:
@@ -313,20 +314,24 @@ def make_figure(panels: dict, references: dict, methods: tuple, columns: int = 4
                              layout="constrained")
     handles: dict = {}
     for axis, ((task, obs), groups) in zip(axes.flat, panels.items()):
-        run_end = 0.0
+        curves = {agent: aggregate(group.seeds) for agent, group in groups.items()}
+        run_end = max(curve.frames[-1] for curve in curves.values())
         metrics = {group.metric for group in groups.values()}
         for method in methods if metrics == {"eval/return"} else ():  # the published curves are returns
             curve = references.get((reference_suite(obs), method, task))
             if curve is None:
                 continue
+            if xlim == "runs":  # the reference up to the first bin past the runs' last frame
+                keep = next((index + 1 for index, frame in enumerate(curve.frames) if frame >= run_end),
+                            len(curve.frames))
+                curve = Curve(*(values[:keep] for values in (curve.frames, curve.mean, curve.low, curve.high,
+                                                             curve.count)))
             color = reference_colors.get(method, "0.6")
             axis.fill_between(curve.frames, curve.low, curve.high, color=color, alpha=0.15, linewidth=0)
             line, = axis.plot(curve.frames, curve.mean, color=color, linewidth=1.0, linestyle="--")
             handles.setdefault(REFERENCE_NAMES.get(method, method), line)
-        for agent, group in groups.items():
-            curve = aggregate(group.seeds)
+        for agent, curve in curves.items():
             color = colors[agent]
-            run_end = max(run_end, curve.frames[-1])
             axis.fill_between(curve.frames, curve.low, curve.high, color=color, alpha=0.25, linewidth=0)
             line, = axis.plot(curve.frames, curve.mean, color=color, linewidth=1.6,
                               marker="o" if len(curve.frames) <= 30 else None, markersize=3)
@@ -337,7 +342,7 @@ def make_figure(panels: dict, references: dict, methods: tuple, columns: int = 4
         if metrics == {"eval/success"}:
             axis.set_ylim(-0.03, 1.03)
         if xlim == "runs" and run_end > 0:
-            axis.set_xlim(0, run_end * 1.02)
+            axis.set_xlim(-0.02 * run_end, run_end * 1.02)
         axis.xaxis.set_major_formatter(FuncFormatter(lambda value, _: frames_text(value)))
         axis.tick_params(labelsize=8)
         axis.grid(alpha=0.3, linewidth=0.5)

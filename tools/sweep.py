@@ -418,6 +418,9 @@ def parse_args(argv):
     for name in ("cpus", "mem", "signal_delay"):
         if getattr(args, name) <= 0:
             raise ToolError(f"--{name.replace('_', '-')} must be positive")
+    if args.time is not None and args.time * 60 <= args.signal_delay:
+        raise ToolError(f"--time {args.time:g} minutes leaves no time before the checkpoint signal, which comes "
+                        f"--signal-delay {args.signal_delay} s before the limit")
     if args.array_parallelism is not None and args.array_parallelism < 1:
         raise ToolError("--array-parallelism must be positive")
     if not (args.slurm or args.local or args.dry_run):
