@@ -7,8 +7,8 @@ r"""Learning curves of training runs beside the published ones (paper §4), and 
 Each RUN_DIR is a run folder (``config.json`` + ``metrics.jsonl``, what ``train.py --logdir``
 writes) or a folder holding run folders at any depth; any mix of tasks, observation types, agents
 and seeds. Runs are grouped by task and observation type (one panel each) and, within a panel, by
-agent (``rep_loss``: ``r2`` is R2-Dreamer, ``dreamer`` the DreamerV3 decoder baseline); the runs
-of a group are its seeds. A warning names any other setting that differs inside a group.
+agent (``rep_loss``: ``r2`` is R2-Dreamer, ``dreamer`` the DreamerV3 decoder baseline,
+``infonce`` and ``dreamerpro`` the other baselines); the runs of a group are its seeds. A warning names any other setting that differs inside a group.
 
 **What is plotted**: the evaluation score against environment frames (action repeat included,
 the ``step`` of metrics.jsonl): ``eval/return`` for DMC, ``eval/success`` (the share of greedy
@@ -62,7 +62,8 @@ from tools._common import ToolError  # noqa: E402
 REFERENCE_CSV = _common.REPO / "docs" / "data" / "reference_curves.csv"
 REFERENCE_METHODS = ("dreamerv3", "drqv2")
 REFERENCE_NAMES = {"dreamerv3": "DreamerV3 (published)", "drqv2": "DrQ-v2 (published)"}
-AGENT_NAMES = {"r2": "R2-Dreamer", "dreamer": "DreamerV3 decoder"}  # rep_loss → label (this code)
+AGENT_NAMES = {"r2": "R2-Dreamer", "dreamer": "DreamerV3 decoder", "infonce": "Dreamer-InfoNCE",
+               "dreamerpro": "DreamerPro"}  # rep_loss → label (this code)
 FINAL_WINDOW = 50_000  # frames: the final score averages the evaluations in the last 50k frames
 # Settings that may differ between the seeds of one group without a warning (logistics only).
 SEED_FIELDS = {"seed", "logdir", "device", "steps", "compile", "amp", "replay_on_device", "keep_freed_memory",
@@ -397,9 +398,9 @@ def table(panels: dict, references: dict, methods: tuple, window: int = FINAL_WI
             rows.append(cells)
     widths = [max(len(row[column]) for row in rows) for column in range(len(header))]
     lines = ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows]
-    notes = [f"final: per seed the mean of its points in the last {window:,} frames of the group's curve, "
-             "then the mean over the seeds with a point there ('seeds': those of all); "
-             "reference: the same over the published per-seed curve"]
+    notes = [f"final: per seed the mean of its points in the last {window:,} frames of the group's curve, then the "
+             "mean over the seeds with a point there\n(seeds: those / all); reference: the same on the published "
+             "per-seed curves"]
     if any(final_score(group.seeds, window).seeds < len(group.seeds)
            for groups in panels.values() for group in groups.values()):
         notes.append("some seeds have no point in their group's last window (runs in progress)")
