@@ -127,20 +127,23 @@ def test_finished_reads_train_config_default(tmp_path):
 
 
 def test_tasks_list_without_rendering():
-    """Reading envs.TASKS and checking the jobs initialises no rendering backend."""
+    """Reading envs.TASKS and checking the jobs loads no OpenGL library and sets no MUJOCO_GL, also
+    for a dm_control task outside the lists (looking it up imports dm_control, which, left to
+    itself, picks a backend and loads libEGL and libGL)."""
     code = textwrap.dedent(f"""
         import os, sys
         sys.path.insert(0, {str(ROOT)!r})
         from tools import sweep
-        jobs = sweep.make_jobs("dmc,metaworld,hopper_stand", "0", ["--size", "debug"], "runs", None)
+        jobs = sweep.make_jobs("dmc,metaworld,hopper_stand,cartpole_two_poles", "0", ["--size", "debug"], "runs", None)
         maps = open("/proc/self/maps").read()
-        print(len(jobs), os.environ.get("MUJOCO_GL"), "libEGL" in maps, "mujoco" in sys.modules,
+        print(len(jobs), os.environ.get("MUJOCO_GL"), "libEGL" in maps, "libGL" in maps, "OSMesa" in maps,
               "OpenGL" in sys.modules)
     """)
     env = {key: value for key, value in os.environ.items() if key != "MUJOCO_GL"}
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ["70", "None", "False", "False", "False"]  # hopper_stand is in dmc already
+    # 20 + 50 + cartpole_two_poles (hopper_stand is in dmc already)
+    assert result.stdout.split() == ["71", "None", "False", "False", "False", "False"]
 
 
 # ------------------------------------------------------------------------------------ bad input
