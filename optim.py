@@ -1,8 +1,9 @@
-r"""Optimisation of R2-Dreamer: LaProp, adaptive gradient clipping and the warm-up (SPEC §7).
+r"""Optimisation of R2-Dreamer: LaProp, adaptive gradient clipping and the warm-up (paper §3).
 
 One LaProp optimiser with one learning rate trains every module (encoder, RSSM, heads,
 projector, actor and critic) from one summed loss. Gradients are clipped per tensor by AGC
-before the step. This file depends on torch alone.
+before the step. This file depends on torch alone. (``fast.enable()`` replaces
+``LaProp.step`` with its multi-tensor form, fast/laprop.py: the same update and state.)
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import torch
 
 
 class LaProp(torch.optim.Optimizer):
-    r"""LaProp (Ziyin et al., 2020) as in the official code (SPEC §7.1).
+    r"""LaProp (Ziyin et al., 2020) as in the official code (paper §3).
 
     Per tensor, with gradient g, step t and learning rate η_t:
 
@@ -23,6 +24,7 @@ class LaProp(torch.optim.Optimizer):
 
     With a constant η this is θ ← θ − η m̄_t / (1 − β₁ᵗ), m̄ the momentum of the normalised
     gradients; unlike Adam the normalisation happens before the momentum. No weight decay.
+    State per tensor: ``step`` t, ``lr_sum`` L_t, ``exp_avg`` m_t, ``exp_avg_sq`` v_t.
     """
 
     def __init__(self, params, lr: float = 4e-5, betas=(0.9, 0.999), eps: float = 1e-20):
@@ -39,46 +41,33 @@ class LaProp(torch.optim.Optimizer):
         for group in self.param_groups:
             beta1, beta2 = group["betas"]
             lr, eps = group["lr"], group["eps"]
-            params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
-            # Tensors that share a step count share the bias corrections and L_t, so each such
-            # set is updated with a few fused multi-tensor ops (normally there is one set).
-            cohorts: dict[int, list] = {}
-            for p in params:
-                state = self.state[p]
+            for param in group["params"]:
+                if param.grad is None:
+                    continue
+                grad, state = param.grad, self.state[param]
                 if not state:
                     state["step"] = 0
-                    state["lr_sum"] = 0.0  # L_t
-                    state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                    state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                    state["lr_sum"] = 0.0  # L_0
+                    state["exp_avg"] = torch.zeros_like(param)  # m_0
+                    state["exp_avg_sq"] = torch.zeros_like(param)  # v_0
                 state["step"] += 1
-                state["lr_sum"] = beta1 * state["lr_sum"] + (1 - beta1) * lr
-                cohorts.setdefault((state["step"], state["lr_sum"]), []).append(p)
-            for (step, lr_sum), members in cohorts.items():
-                grads = [p.grad for p in members]
-                exp_avgs = [self.state[p]["exp_avg"] for p in members]
-                exp_avg_sqs = [self.state[p]["exp_avg_sq"] for p in members]
-                torch._foreach_mul_(exp_avg_sqs, beta2)
-                torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)  # v_t
-                denom = torch._foreach_div(exp_avg_sqs, 1 - beta2 ** step)
-                torch._foreach_sqrt_(denom)
-                torch._foreach_add_(denom, eps)
-                normed = torch._foreach_div(grads, denom)  # n_t
-                torch._foreach_mul_(exp_avgs, beta1)
-                torch._foreach_add_(exp_avgs, normed, alpha=(1 - beta1) * lr)  # m_t
-                torch._foreach_add_(members, exp_avgs, alpha=-lr / lr_sum)  # θ ← θ − (η_t/L_t) m_t
+                step, exp_avg, exp_avg_sq = state["step"], state["exp_avg"], state["exp_avg_sq"]
+                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)  # v_t
+                normed = grad / ((exp_avg_sq / (1 - beta2 ** step)).sqrt() + eps)  # n_t
+                exp_avg.mul_(beta1).add_(normed, alpha=(1 - beta1) * lr)  # m_t
+                state["lr_sum"] = beta1 * state["lr_sum"] + (1 - beta1) * lr  # L_t
+                param.add_(exp_avg, alpha=-lr / state["lr_sum"])  # θ ← θ − (η_t / L_t) m_t
         return loss
 
 
 def warmup_lr(update: int, lr: float = 4e-5, warmup: int = 1000) -> float:
-    r"""η_k = lr · min(1, (k + 1) / warmup), k = completed updates (SPEC §7.2). No decay after."""
+    r"""η_k = lr · min(1, (k + 1) / warmup), k = completed updates (the official schedule). No decay after."""
     return lr * min(1.0, (update + 1) / warmup)
 
 
 @torch.no_grad()
 def clip_grad_agc_(params, clip: float = 0.3, pmin: float = 1e-3) -> torch.Tensor:
-    r"""Adaptive gradient clipping per tensor, in place (Brock et al., 2021; SPEC §7.3).
+    r"""Adaptive gradient clipping per tensor, in place (Brock et al., 2021; paper §3).
 
         g ← g / max(1, ‖g‖ / (clip · max(‖θ‖, pmin)))
 

@@ -1,13 +1,14 @@
-r"""Recurrent state-space model with a block-GRU core (paper §2, SPEC §3–4.1).
+r"""Recurrent state-space model with a block-GRU core (paper §2).
 
-    h_t = f_θ(h_{t−1}, z_{t−1}, a_{t−1})      deterministic block-GRU core   (SPEC §3.1)
-    z_t ~ q_ψ(z_t | h_t, e_t)                 posterior, used on real data   (SPEC §3.2)
-    ẑ_t ~ p_φ(ẑ_t | h_t)                      prior, used in imagination     (SPEC §3.3)
+    h_t = f_θ(h_{t−1}, z_{t−1}, a_{t−1})      deterministic block-GRU core
+    z_t ~ q_ψ(z_t | h_t, e_t)                 posterior, used on real data
+    ẑ_t ~ p_φ(ẑ_t | h_t)                      prior, used in imagination
     f_t = [flatten(z_t), h_t]                 the feature every head reads
 
 z is S = 32 one-hot variables with K classes (16 at the default size), sampled with 1 % unimix
 and the hard Gumbel straight-through estimator. The initial state is all zeros (there is no
-learned initial state; SPEC §3.6), and is_first resets h, z and the previous action to zero.
+learned initial state, as in the official code), and is_first resets h, z and the previous
+action to zero.
 
 Shapes: B batch, T time, N = B·T, S latent variables, K classes, D deter size, A action size,
 E embedding, F = S·K + D feature.
@@ -21,7 +22,6 @@ import torch.nn.functional as F
 
 from distributions import OneHotCategorical
 from networks import MLP, BlockLinear, RMSNorm, hidden_layer
-from weight_tape import loop_weight_grads
 
 
 class RSSM(nn.Module):
@@ -44,29 +44,22 @@ class RSSM(nn.Module):
         self.deter, self.stoch, self.classes, self.blocks = deter, stoch, classes, blocks
         self.unimix = unimix
         self.feat_size = stoch * classes + deter
-        # Core input layers (SPEC §3.1 step 2): x0 from h, x1 from flat z, x2 from the action.
+        # Core input layers: x0 from h, x1 from flat z, x2 from the action.
         self.in_deter = hidden_layer(deter, hidden)
         self.in_stoch = hidden_layer(stoch * classes, hidden)
         self.in_action = hidden_layer(action_dim, hidden)
-        # Block-GRU (steps 3–5): block g reads [chunk_g(h), u] with u = [x0, x1, x2], through one
+        # Block-GRU: block g reads [chunk_g(h), u] with u = [x0, x1, x2], through one
         # (G, D/G + 3H, D/G) weight, initialised with fan_in = G·(D/G + 3H) (the official layer).
         self.gru_in = BlockLinear(deter + blocks * 3 * hidden, deter, blocks)
         self.gru_norm = RMSNorm(deter)
         self.gru_out = BlockLinear(deter, 3 * deter, blocks)
-        # Posterior q(z | h, e) with 1 hidden layer and prior p(z | h) with 2 (SPEC §3.2–3.3).
+        # Posterior q(z | h, e) with 1 hidden layer and prior p(z | h) with 2.
         self.posterior_net = MLP(deter + embed_size, hidden, 1, stoch * classes)
         self.prior_net = MLP(deter, hidden, 2, stoch * classes)
-        # The posterior loop batches its layers' weight gradients (``observe``); off for
-        # torch.compile, which traces the plain layers (``Agent.compile_steps``).
-        self.batch_loop_grads = True
-
-    def loop_layers(self) -> list[nn.Module]:
-        """The layers that the filtering step applies at every time step."""
-        return [self.in_deter, self.in_stoch, self.in_action, self.gru_in, self.gru_out, self.posterior_net]
 
     # ----------------------------------------------------------------------------- state
     def initial(self, batch: int, device=None, dtype=torch.float32):
-        r"""Zero state (SPEC §3.6): stoch (batch, S, K), deter (batch, D)."""
+        r"""Zero state: stoch (batch, S, K), deter (batch, D)."""
         stoch = torch.zeros(batch, self.stoch, self.classes, device=device, dtype=dtype)
         deter = torch.zeros(batch, self.deter, device=device, dtype=dtype)
         return stoch, deter
@@ -81,7 +74,7 @@ class RSSM(nn.Module):
 
     # ------------------------------------------------------------------------------ core
     def core(self, stoch: torch.Tensor, deter: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        r"""One block-GRU step h_t = f_θ(h_{t−1}, z_{t−1}, a_{t−1}) (SPEC §3.1).
+        r"""One block-GRU step h_t = f_θ(h_{t−1}, z_{t−1}, a_{t−1}) (paper §2).
 
             ã = a / sg(max(1, |a|))                              (soft clip to [−1, 1])
             u = [x0(h), x1(z), x2(ã)],  block g input [chunk_g(h), u]
@@ -119,7 +112,7 @@ class RSSM(nn.Module):
 
     # ----------------------------------------------------------------------- observe/imagine
     def obs_step(self, stoch, deter, prev_action, embed, is_first):
-        r"""Filtering step on real data (SPEC §3.5).
+        r"""Filtering step on real data (paper §2).
 
         1. where is_first: h_{t−1}, z_{t−1}, a_{t−1} ← 0;  2. h_t = core(·);
         3. z_t ~ q(z_t | h_t, e_t).
@@ -146,13 +139,13 @@ class RSSM(nn.Module):
         return stoch, deter
 
     def observe(self, embed, prev_action, is_first, stoch, deter):
-        r"""Run the posterior over a sequence from a start state (SPEC §3.5, §8).
+        r"""Run the posterior over a sequence from a start state (paper §3).
+
+            for t = 1 … T:  (z_t, h_t) = obs_step(z_{t−1}, h_{t−1}, a_{t−1}, e_t, is_first_t)
 
         The prior logits are computed afterwards, in one batch, from every posterior h_t:
-        they are needed only for the KL. The loop's layers sum their weight gradients over
-        the T steps in one matmul each (``weight_tape.loop_weight_grads``; the same gradients,
-        about 0.15–0.2 s less backward per 12M update on a 2-core CPU), unless
-        ``batch_loop_grads`` is False.
+        they are needed only for the KL. (``fast.enable()`` wraps this loop so that each layer
+        applied at every step forms its weight gradient in one matmul: fast/weight_tape.py.)
 
         Args:
             embed: (B, T, E) encoder outputs.
@@ -163,13 +156,11 @@ class RSSM(nn.Module):
             dict of stoch (B, T, S, K), deter (B, T, D), post_logits and prior_logits (B, T, S, K).
         """
         stochs, deters, logits = [], [], []
-        # Each layer's weight gradient summed over the T steps in one matmul (weight_tape.py).
-        with loop_weight_grads(*self.loop_layers(), enabled=self.batch_loop_grads):
-            for t in range(embed.shape[1]):
-                stoch, deter, logit = self.obs_step(stoch, deter, prev_action[:, t], embed[:, t], is_first[:, t])
-                stochs.append(stoch)
-                deters.append(deter)
-                logits.append(logit)
+        for t in range(embed.shape[1]):
+            stoch, deter, logit = self.obs_step(stoch, deter, prev_action[:, t], embed[:, t], is_first[:, t])
+            stochs.append(stoch)
+            deters.append(deter)
+            logits.append(logit)
         deter = torch.stack(deters, 1)  # (B, T, D)
         return {
             "stoch": torch.stack(stochs, 1),  # (B, T, S, K)
@@ -180,7 +171,7 @@ class RSSM(nn.Module):
 
 
 def kl_loss(post_logits: torch.Tensor, prior_logits: torch.Tensor, free_nats: float = 1.0):
-    r"""KL balancing with free bits (DreamerV3 §2, SPEC §4.1).
+    r"""KL balancing with free bits (paper §3; DreamerV3).
 
         KL(q ‖ p) = Σ_s Σ_k q_sk (log q_sk − log p_sk),  from the softmax of the *raw* logits
         L_dyn = max(free, KL(sg(q) ‖ p))   trains the prior towards the posterior

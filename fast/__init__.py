@@ -1,2 +1,74 @@
-"""Exact speed rewrites of pieces that the top-level modules define in their plain form. Each is
-tested equal to its plain form (values and gradients); ``fast.enable()`` switches them on."""
+r"""Exact speed rewrites of what the top-level modules define in their plain form.
+
+The top-level modules hold the definitions, the form to read beside the paper. Each module
+here holds a drop-in replacement for one of them that computes the same function (tested
+equal, values and gradients, in tests/test_fast*.py) in less time, and one switch puts them
+all in place or takes them all out:
+
+    import fast
+    fast.enable()               # every fast form in place (training's default, ``--fast``)
+    fast.disable()              # the plain forms (``--no-fast``)
+    with fast.enabled(False):   # for a block, then back to what it was
+        ...
+
+    plain form (the definition)                       fast form               what it saves
+    networks.RMSNorm.forward                          fast/rmsnorm.py         passes over memory, float32 copies
+    rssm.RSSM.observe                                 fast/weight_tape.py     T weight-gradient matmuls → 1 a layer
+    optim.LaProp.step                                 fast/laprop.py          per-tensor ops → multi-tensor ops
+    baselines.decoder.ConvDecoder.upsample_conv       fast/upsample_conv.py   64 % of the decoder's multiply-adds
+
+The switch replaces those class attributes, so it acts on models built before or after it.
+Call it before ``torch.compile``: dynamo traces whichever form is in place then (the weight
+tape steps aside by itself when the loop's steps are compiled, ``weight_tape.compiled``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import networks
+import optim
+import rssm
+from baselines import decoder
+from fast import laprop, rmsnorm, upsample_conv, weight_tape
+
+# (owner, attribute, fast form): the fast form computes what owner.attribute computes.
+REPLACEMENTS = (
+    (networks.RMSNorm, "forward", rmsnorm.forward),
+    (rssm.RSSM, "observe", weight_tape.observe),
+    (optim.LaProp, "step", laprop.step),
+    (decoder.ConvDecoder, "upsample_conv", upsample_conv.upsample_conv),
+)
+# The plain step as torch.optim will have it after the first LaProp is made (inside its hooks).
+optim.LaProp.step = laprop.with_optimizer_hooks(vars(optim.LaProp)["step"])
+PLAIN = tuple(vars(owner)[name] for owner, name, _ in REPLACEMENTS)  # the definitions
+
+_enabled = False
+
+
+def enable(enabled: bool = True) -> None:
+    """Put every fast form in place (``enabled=True``) or put the plain forms back."""
+    global _enabled
+    for (owner, name, fast_form), plain in zip(REPLACEMENTS, PLAIN):
+        setattr(owner, name, fast_form if enabled else plain)
+    _enabled = bool(enabled)
+
+
+def disable() -> None:
+    """The plain forms everywhere (same as ``enable(False)``)."""
+    enable(False)
+
+
+def is_enabled() -> bool:
+    return _enabled
+
+
+@contextlib.contextmanager
+def enabled(flag: bool = True):
+    """``enable(flag)`` for the duration of a ``with`` block, then the previous setting again."""
+    before = _enabled
+    enable(flag)
+    try:
+        yield
+    finally:
+        enable(before)

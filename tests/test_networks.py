@@ -1,6 +1,7 @@
-"""Tests of networks.py: the SPEC §1 initialisation, BlockLinear, the MLP and the encoders,
+"""Tests of networks.py: the initialisation, RMSNorm, BlockLinear, the MLP and the encoders,
 each compared with a hand-written reference. (The exact parameter counts of the default
-model are checked in test_agent.py, where ``Agent.parameter_counts`` lives.)"""
+model are checked in test_agent.py, where ``Agent.parameter_counts`` lives; the decoder
+baseline in test_decoder.py; the fast RMSNorm in test_fast.py.)"""
 
 import math
 
@@ -10,7 +11,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from distributions import symlog
-from networks import MLP, BlockLinear, ConvEncoder, MLPEncoder, Projector, count_parameters, init_, linear
+from networks import MLP, BlockLinear, ConvEncoder, MLPEncoder, Projector, RMSNorm, count_parameters, init_, linear
 
 
 def rms_norm(x, scale, eps=1e-4):
@@ -59,6 +60,38 @@ def test_outscale_zero_gives_zero_weights_and_small_outscale_scales():
     assert small.net[-1].weight.std().item() == pytest.approx(0.01 / math.sqrt(256), rel=0.03)
     # hidden layers are untouched by outscale
     assert small.net[0][0].weight.std().item() == pytest.approx(1 / 8, rel=0.05)
+
+
+# -------------------------------------------------------------------------------- RMSNorm
+def test_rmsnorm_is_the_written_out_formula_with_eps_1e_4():
+    """y = x / √(mean(x²) + 1e-4) · g over the last dimension, float64 kept float64; rows with
+    a small mean square show the ε (it is not 1e-5 or 1e-6)."""
+    torch.manual_seed(7)
+    norm = RMSNorm(6).double()
+    assert norm.eps == 1e-4 and torch.equal(norm.weight, torch.ones(6, dtype=torch.float64))
+    nn.init.uniform_(norm.weight, 0.5, 1.5)
+    x = torch.randn(4, 3, 6, dtype=torch.float64)
+    x[0] *= 1e-2  # mean(x²) ~ 1e-4: the ε changes the result by a factor of about √2
+    out = norm(x)
+    assert out.dtype == torch.float64
+    torch.testing.assert_close(out, rms_norm(x, norm.weight), rtol=1e-12, atol=1e-14)
+    assert not torch.allclose(out[0], rms_norm(x, norm.weight, eps=1e-6)[0], rtol=1e-3)
+
+
+def test_rmsnorm_under_bf16_autocast_returns_bf16_with_float32_statistics():
+    """Under autocast the input is bfloat16 (a linear layer's output) and so is the output; the
+    result is the float64 formula applied to that bfloat16 input, to the output's rounding."""
+    torch.manual_seed(8)
+    layer, norm = nn.Linear(16, 512), RMSNorm(512)
+    nn.init.uniform_(norm.weight, 0.5, 1.5)
+    x = torch.randn(8, 16) * 4
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        hidden = layer(x)
+        out = norm(hidden)
+    assert hidden.dtype == out.dtype == torch.bfloat16
+    expected = rms_norm(hidden.double(), norm.weight.double())
+    torch.testing.assert_close(out.double(), expected, rtol=2 ** -8, atol=1e-6)
+    assert norm(layer(x)).dtype == torch.float32  # without autocast float32 stays float32
 
 
 # ---------------------------------------------------------------------------- BlockLinear
@@ -160,78 +193,3 @@ def test_conv_encoder_matches_hand_written_stages():
         out = encoder(image)
     assert encoder.out_features == 64
     torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-5)
-
-
-# ------------------------------------------------------------------------------------ decoder
-@pytest.mark.parametrize("size", [(4, 4), (3, 5)])
-def test_upsample_conv_equals_nearest_upsample_then_conv5(size):
-    """The sub-pixel form is the same function as upsample → conv5 ("same" padding), values and
-    gradients (float64, so any difference is a bug, not rounding)."""
-    from networks import _upsample_taps, interleave_phases, upsample_conv
-    torch.manual_seed(0)
-    x = torch.randn(2, *size, 6, dtype=torch.float64, requires_grad=True)
-    weight = torch.randn(7, 6, 5, 5, dtype=torch.float64, requires_grad=True)
-    bias = torch.randn(7, dtype=torch.float64, requires_grad=True)
-    ours = interleave_phases(upsample_conv(x, weight, bias, _upsample_taps().double()))
-    upsampled = F.interpolate(x.permute(0, 3, 1, 2), scale_factor=2, mode="nearest")
-    reference = F.conv2d(upsampled, weight, bias, padding=2).permute(0, 2, 3, 1)
-    assert ours.shape == reference.shape == (2, 2 * size[0], 2 * size[1], 7)
-    torch.testing.assert_close(ours, reference, rtol=0, atol=1e-12)
-    cotangent = torch.randn_like(reference)
-    for a, b in zip(torch.autograd.grad((ours * cotangent).sum(), (x, weight, bias)),
-                    torch.autograd.grad((reference * cotangent).sum(), (x, weight, bias))):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-11)
-
-
-def decoder_input_map(decoder, stoch, deter):
-    """The decoder's first (N, r, r, C) map, built position by position with a loop over the
-    blocks of the h path: block g reads chunk g of h and its output, read as (r, r, C/G),
-    fills channels g·C/G … (g+1)·C/G − 1 at every position (the official layout)."""
-    groups, res, channels = decoder.from_deter.blocks, decoder.minres, decoder.channels
-    per_block = channels // groups
-    chunk = deter.shape[-1] // groups
-    weight, bias = decoder.from_deter.weight, decoder.from_deter.bias  # (G, D/G, r·r·C/G), (G·r·r·C/G,)
-    stoch_path = decoder.from_stoch(stoch)  # (N, r·r·C), read in (r, r, C) order
-    out = torch.zeros(deter.shape[0], res, res, channels, dtype=deter.dtype)
-    for g in range(groups):
-        block = deter[:, g * chunk:(g + 1) * chunk] @ weight[g] + bias[g * weight.shape[2]:(g + 1) * weight.shape[2]]
-        for i in range(res):
-            for j in range(res):
-                for c in range(per_block):
-                    channel = g * per_block + c
-                    out[:, i, j, channel] = (block[:, (i * res + j) * per_block + c]
-                                             + stoch_path[:, (i * res + j) * channels + channel])
-    return out
-
-
-def test_conv_decoder_first_map_follows_the_official_block_layout():
-    """Each block of the h path writes C/G channels at all r×r positions (not all C channels of
-    a few positions): the decoder's map before its first norm equals the written-out loop."""
-    from networks import ConvDecoder
-    torch.manual_seed(1)
-    decoder = ConvDecoder(stoch_size=12, deter=32, blocks=4, units=8, depth=4, image_size=32).double()
-    nn.init.normal_(decoder.from_deter.bias)
-    captured = {}
-    decoder.in_norm.register_forward_hook(lambda module, args, out: captured.setdefault("map", args[0]))
-    stoch, deter = torch.randn(5, 12, dtype=torch.float64), torch.randn(5, 32, dtype=torch.float64)
-    decoder(stoch, deter)
-    torch.testing.assert_close(captured["map"], decoder_input_map(decoder, stoch, deter), rtol=0, atol=1e-12)
-
-
-def test_conv_decoder_matches_hand_written_upsample_conv_stages():
-    """ConvDecoder against the DreamerV3 recipe written out: the input map, then 3 × [upsample →
-    conv5 → RMSNorm → SiLU] and upsample → conv5 → sigmoid (SPEC §12)."""
-    from networks import ConvDecoder
-    torch.manual_seed(0)
-    decoder = ConvDecoder(stoch_size=32, deter=64, blocks=8, units=16, depth=4, image_size=32).double()
-    for conv in decoder.convs:  # non-zero biases, so a misplaced bias would show
-        nn.init.normal_(conv.bias)
-    stoch, deter = torch.randn(3, 32, dtype=torch.float64), torch.randn(3, 64, dtype=torch.float64)
-    x = decoder_input_map(decoder, stoch, deter)
-    x = F.silu(rms_norm(x, decoder.in_norm.weight)).permute(0, 3, 1, 2)
-    for index, conv in enumerate(decoder.convs):
-        x = F.conv2d(F.interpolate(x, scale_factor=2, mode="nearest"), conv.weight, conv.bias, padding=2)
-        if index < 3:
-            x = F.silu(rms_norm(x.permute(0, 2, 3, 1), decoder.norms[index].weight)).permute(0, 3, 1, 2)
-    reference = torch.sigmoid(x.permute(0, 2, 3, 1))
-    torch.testing.assert_close(decoder(stoch, deter), reference, rtol=0, atol=1e-12)

@@ -1,4 +1,5 @@
-"""Tests of optim.py: LaProp against SPEC §7.1 in a Python loop, the warm-up, and AGC (SPEC §7.3)."""
+"""Tests of optim.py: LaProp against its equations in a Python loop, the warm-up, and AGC. (The fast
+LaProp step, fast/laprop.py, is tested against this plain one in test_fast.py.)"""
 
 import math
 
@@ -19,7 +20,7 @@ def grad_sequence(steps, seed=1):
 
 
 def naive_laprop(theta, grads, lrs, beta1=0.9, beta2=0.999, eps=1e-20):
-    """SPEC §7.1 element by element in float64 Python."""
+    """LaProp's equations element by element in float64 Python."""
     theta = [p.detach().double().flatten().tolist() for p in theta]
     m = [[0.0] * len(p) for p in theta]
     v = [[0.0] * len(p) for p in theta]
@@ -47,7 +48,7 @@ def run_laprop(params, grads, lrs, **kwargs):
     return opt
 
 
-def test_laprop_matches_spec_loop_with_varying_lr():
+def test_laprop_matches_the_equations_loop_with_varying_lr():
     params = make_params()
     initial = [p.detach().clone() for p in params]
     grads = grad_sequence(6)

@@ -1,4 +1,5 @@
-"""Tests of rssm.py: the free-bits KL by hand, the block-GRU core by hand, resets and shapes (SPEC §3–4.1)."""
+"""Tests of rssm.py: the free-bits KL by hand, the block-GRU core by hand, resets and shapes (paper §2–3).
+The fast ``observe`` (fast/weight_tape.py) is tested against the plain loop in test_fast_weight_tape.py."""
 
 import math
 
@@ -82,7 +83,7 @@ def test_no_gradient_below_free_nats():
 
 # ---------------------------------------------------------------------------------- core
 def naive_core(rssm, stoch, deter, action):
-    """The SPEC §3.1 block-GRU step with explicit loops over the blocks."""
+    """The block-GRU step with explicit loops over the blocks."""
     def hidden(layer, x):
         lin, norm = layer[0], layer[1]
         y = x @ lin.weight.T + lin.bias
@@ -248,41 +249,6 @@ def test_block_gru_input_layer_is_the_official_single_tensor():
     fan_in = 8 * (2048 // 8 + 3 * 256)
     assert rssm.gru_in.weight.shape == (8, 2048 // 8 + 3 * 256, 2048 // 8)
     assert rssm.gru_in.weight.std().item() == pytest.approx(1 / fan_in ** 0.5, rel=0.02)
-
-
-def test_observe_batched_weight_gradients_equal_per_step_autograd():
-    """``observe`` sums each loop layer's weight gradient over T in one matmul (WeightTape):
-    the same posteriors and the same gradient for every parameter and the embeddings as plain
-    per-step autograd, with episode starts inside the sequence (float64)."""
-    rssm = small_rssm(11).double()
-    batch, time = 3, 6
-    embed = torch.randn(batch, time, 10, dtype=torch.float64, requires_grad=True)
-    prev_action = torch.randn(batch, time, 3, dtype=torch.float64)
-    is_first = torch.zeros(batch, time, dtype=torch.bool)
-    is_first[0, 0] = is_first[1, 3] = True
-    stoch0 = F.one_hot(torch.randint(0, 5, (batch, 4)), 5).double()
-    deter0 = torch.randn(batch, 16, dtype=torch.float64)
-    coef = {name: torch.randn(batch, time, *shape, dtype=torch.float64)
-            for name, shape in (("stoch", (4, 5)), ("deter", (16,)), ("post_logits", (4, 5)), ("prior_logits", (4, 5)))}
-    params = [*rssm.parameters(), embed]
-
-    def run(batched):
-        rssm.batch_loop_grads = batched
-        for p in params:
-            p.grad = None
-        torch.manual_seed(3)  # the same Gumbel noise in both runs
-        out = rssm.observe(embed, prev_action, is_first, stoch0, deter0)
-        sum((coef[name] * out[name]).sum() for name in coef).backward()
-        return out, [p.grad.clone() for p in params]
-
-    out_plain, plain = run(False)
-    out_taped, taped = run(True)
-    for name in coef:
-        torch.testing.assert_close(out_taped[name], out_plain[name], rtol=0, atol=1e-12)
-    for a, b in zip(taped, plain):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
-    weights = [rssm.gru_in.weight, rssm.gru_out.weight, rssm.in_stoch[0].weight]
-    assert all(w.grad.abs().sum() > 0 for w in weights)
 
 
 def test_agc_clips_the_block_gru_input_layer_by_the_norm_of_the_whole_official_tensor():

@@ -1,4 +1,4 @@
-r"""Batched weight gradients for a layer applied at every step of a Python loop (speed only).
+r"""Batched weight gradients for the layers of a Python loop: the fast form of ``rssm.RSSM.observe``.
 
 A layer used at each of T steps of a recurrence, y_t = x_t W, has the weight gradient
 
@@ -9,13 +9,15 @@ posterior loop), each writing a full-size gradient that is then added to the run
 small N that traffic costs more than the arithmetic. ``loop_weight_grads`` records (x_t, g_t)
 during the backward pass instead and forms Xᵀ G in one matmul over all T·N rows. The values
 and gradients are those of plain autograd (up to the order of float sums); only the speed
-changes. The layer protocol is small: a layer with a ``tape`` attribute routes its matmul
-through ``tape.matmul`` while the attribute is set (``networks.Linear``, ``networks.BlockLinear``).
+changes. Inside the block each ``nn.Linear`` and ``networks.BlockLinear`` of the given modules
+routes its matmul through its tape (an instance ``forward``, removed on exit).
 
     with loop_weight_grads(layer_a, layer_b):
         for t in range(T):
             h = step(h, x[t])          # uses layer_a and layer_b
     loss(h).backward()                 # each weight's gradient: one matmul
+
+``observe`` is ``RSSM.observe`` run inside that block over the layers of the filtering step.
 """
 
 from __future__ import annotations
@@ -25,6 +27,11 @@ import contextlib
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from networks import BlockLinear
+from rssm import RSSM
+
+_plain_observe = RSSM.observe  # the definition (rssm.py)
 
 
 class _LoopWeight(torch.autograd.Function):
@@ -65,19 +72,15 @@ class _TapedMatmul(torch.autograd.Function):
 
 
 class WeightTape:
-    r"""A layer's weight gradient over all steps of a loop, as one matmul (speed only).
+    r"""A layer's weight gradient over all steps of a loop, as one matmul.
 
-    A layer applied at each of T steps of a recurrence, y_t = x_t W, has the weight gradient
+        ∂L/∂W = Σ_t x_tᵀ g_t = Xᵀ G,   X = [x_1; …; x_T] (T·N, I),  G = [g_1; …; g_T] (T·N, O)
 
-        ∂L/∂W = Σ_t x_tᵀ g_t = Xᵀ G,   X = [x_1; …; x_T] (T·N, I),  G = [g_1; …; g_T] (T·N, O),
-
-    with g_t = ∂L/∂y_t. Autograd computes each term at its own step: a matmul over only N rows
-    (16 in the posterior loop) that writes a whole I × O gradient and adds it to the running
-    sum, so the backward pass streams T full copies of every weight through memory. The tape
-    records (x_t, g_t) as each step's backward runs and computes Xᵀ G once at the end. The order
-    is autograd's own: the weight enters the loop through one ``_LoopWeight`` node that every
-    step's matmul reads, and autograd runs a node's backward only after all of its consumers'.
-    The sum is the same; only the rounding differs (one matmul instead of T partial sums).
+    The tape records (x_t, g_t) as each step's backward runs and computes Xᵀ G once at the
+    end. The order is autograd's own: the weight enters the loop through one ``_LoopWeight``
+    node that every step's matmul reads, and autograd runs a node's backward only after all of
+    its consumers'. The sum is the same; only the rounding differs (one matmul instead of T
+    partial sums).
 
     Shapes: weight (O, I) for a dense layer, x (..., I) → (..., O); or (G, I, O) for G blocks,
     x (G, N, I) → (G, N, O). The weight is given in the compute dtype.
@@ -110,27 +113,61 @@ class WeightTape:
         return torch.bmm(x.transpose(1, 2), grad)  # (G, I, O)
 
 
+def _taped_forward(layer: nn.Module, tape: WeightTape):
+    """The layer's forward with its matmul on the tape (the same function as its own forward)."""
+    if isinstance(layer, BlockLinear):
+        def forward(x):
+            lead = x.shape[:-1]
+            y = tape.matmul(x.reshape(-1, layer.blocks, layer.weight.shape[1]).transpose(0, 1))  # (G, N, O/G)
+            return y.transpose(0, 1).reshape(*lead, -1) + layer.bias.to(y.dtype)
+    else:
+        def forward(x):
+            return tape.matmul(x, layer.bias)
+    return forward
+
+
 @contextlib.contextmanager
 def loop_weight_grads(*modules: nn.Module, enabled: bool = True):
-    r"""Inside the block, every layer in ``modules`` that takes a tape (a ``tape`` attribute:
-    ``networks.Linear`` and ``networks.BlockLinear``) sums its weight gradient over all of its
-    calls in one matmul (``WeightTape``): wrap a Python loop that applies the same layers at
-    each step. Same values and gradients (up to rounding); outside the block the layers are
-    ordinary. Does nothing without grad mode or with ``enabled=False`` (``torch.compile``
-    should trace the plain layers: the tape is Python state written during the backward pass).
+    r"""Inside the block, every ``nn.Linear`` and ``BlockLinear`` in ``modules`` sums its weight
+    gradient over all of its calls in one matmul (``WeightTape``): wrap a Python loop that
+    applies the same layers at each step. Same values and gradients (up to rounding); outside
+    the block the layers are ordinary. Does nothing without grad mode or with ``enabled=False``.
 
     Under autocast each weight is cast once, on entry, to the autocast dtype.
     """
-    layers = [m for module in modules for m in module.modules() if hasattr(type(m), "tape")]
+    layers = [m for module in modules for m in module.modules() if isinstance(m, (nn.Linear, BlockLinear))]
     if not (enabled and torch.is_grad_enabled() and layers):
         yield
         return
     device = layers[0].weight.device.type
     dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else None
     for layer in layers:
-        layer.tape = WeightTape(layer.weight.to(dtype or layer.weight.dtype))
+        layer.forward = _taped_forward(layer, WeightTape(layer.weight.to(dtype or layer.weight.dtype)))
     try:
         yield
     finally:
         for layer in layers:
-            layer.tape = None
+            del layer.forward  # back to the class's forward
+
+
+def loop_layers(rssm: RSSM) -> list[nn.Module]:
+    """The layers that the filtering step applies at every time step (all but the prior)."""
+    return [rssm.in_deter, rssm.in_stoch, rssm.in_action, rssm.gru_in, rssm.gru_out, rssm.posterior_net]
+
+
+def compiled(rssm: RSSM) -> bool:
+    r"""Whether torch.compile runs part of the filtering loop: ``rssm.observe`` being traced,
+    a step method replaced on the instance (``rssm.core = torch.compile(rssm.core)``, as
+    ``Agent.compile_steps`` does) or a module compiled in place (``module.compile()``). The
+    tape is Python state written during the backward pass, which dynamo cannot trace, so the
+    loop then runs plain."""
+    return (torch.compiler.is_compiling()
+            or any(name in vars(rssm) for name in ("obs_step", "core", "posterior_logits"))
+            or any(getattr(m, "_compiled_call_impl", None) is not None for m in rssm.modules()))
+
+
+def observe(self: RSSM, embed, prev_action, is_first, stoch, deter):
+    r"""``RSSM.observe``, fast form: the same loop with the weight gradient of every layer of the
+    filtering step summed over the T steps in one matmul (skipped under torch.compile)."""
+    with loop_weight_grads(*loop_layers(self), enabled=not compiled(self)):
+        return _plain_observe(self, embed, prev_action, is_first, stoch, deter)
