@@ -1,11 +1,13 @@
-"""bench.py: a smoke test at the debug size (a benchmark is not a timed test)."""
+"""tools/bench.py: a smoke test at the debug size (a benchmark is not a timed test), and its
+bad-input errors."""
 
 import json
 
 import pytest
 import torch
 
-import bench
+import fast
+from tools import bench
 
 
 def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
@@ -14,14 +16,23 @@ def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
                          "--batch-length", "8", "--env-tasks", "synthetic_dot", "--env-counts", "1",
                          "--env-steps", "20", "--json", str(out)])
     printed = capsys.readouterr().out
-    for name in ("r2/fp32", "dreamer/fp32", "r2/bf16", "dreamer/bf16"):
+    names = [f"{rep}/{amp}/{form}" for rep in ("r2", "dreamer") for amp in ("fp32", "bf16") for form in ("fast", "plain")]
+    assert sorted(result["updates"]) == sorted(names)
+    for name in names:
         row = result["updates"][name]
         assert row["median_s"] > 0 and row["min_s"] <= row["median_s"]
         assert row["gflop"] > 0 and row["achieved_gflops"] > 0
         assert name in printed
-    # The decoder baseline does more work than R2 at the same size.
-    assert result["updates"]["dreamer/fp32"]["gflop"] > result["updates"]["r2/fp32"]["gflop"]
-    assert "faster than the decoder baseline (fp32)" in printed
+    updates = result["updates"]
+    # The decoder baseline does more work than R2 at the same size, and its plain form (upsample
+    # then conv5) more than its sub-pixel form; R2's forms do the same multiply-adds.
+    assert updates["dreamer/fp32/fast"]["gflop"] > updates["r2/fp32/fast"]["gflop"]
+    assert updates["dreamer/fp32/plain"]["gflop"] > updates["dreamer/fp32/fast"]["gflop"]
+    assert abs(updates["r2/fp32/plain"]["gflop"] - updates["r2/fp32/fast"]["gflop"]) < 1e-6 * updates["r2/fp32/fast"]["gflop"]
+    for key in ("fp32, fast", "fp32, plain", "bf16, fast", "bf16, plain"):
+        assert f"faster than the decoder baseline ({key})" in printed
+    assert "speedup_fast_over_plain/dreamer/fp32" in result
+    assert not fast.is_enabled()  # the bench leaves the switch as it found it
     assert result["matmul_peak_gflops"]["fp32"] > 0
     assert result["collection"]["synthetic_dot/envs1_frames_per_s"] > 0
     assert result["collection"]["synthetic_dot/envs1_vs_bare"] > 0
@@ -32,6 +43,7 @@ def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["--env-tasks", "walker_wlak"], "walker_wlak"),
     (["--device", "cuda"], "no GPU is visible"),
+    (["--forms", "fast,quick"], "--forms"),
 ])
 def test_bench_bad_input_is_one_error_line_before_any_work(argv, message, capsys, monkeypatch):
     if "cuda" in argv and torch.cuda.is_available():

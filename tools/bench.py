@@ -1,32 +1,42 @@
-r"""Speed benchmark: ``python bench.py`` (issue: the paper's 1.59× claim, checked in this code).
+r"""Speed benchmark: the paper's wall-clock claim (R2-Dreamer 1.59× faster than the decoder, paper §4).
 
 Times the full update step — forward, backward, AGC, LaProp step and the latent write-back —
 on fake data of the real shapes (64×64×3 images, walker's 6-d actions, B = 16, T = 64, the
 default 12M model) for R2-Dreamer and for the DreamerV3 decoder baseline, in fp32 and with
-bf16 autocast. The two agents alternate within each round so that machine drift hits both
+bf16 autocast, each with the fast forms in place (``fast.enable()``, training's default) and in
+the plain forms (the definitions; the decoder as the paper's DreamerV3 computes it, upsample
+then conv5). The agents and forms alternate within each round so that machine drift hits all
 alike. It also counts the FLOPs of one update (torch.utils.flop_counter), measures the
 machine's matmul peak in the same run, and times environment collection (frames/s for 1 and N
 processes) against the bare renderer. Results are printed and written as JSON.
 
-    python bench.py                        # everything, default sizes (minutes on a CPU)
-    python bench.py --size debug --reps 1 --batch-length 8 --no-env   # a quick smoke run
+    python tools/bench.py                  # everything, default sizes (minutes on a CPU)
+    python tools/bench.py --size debug --reps 1 --batch-length 8 --no-env   # a quick smoke run
+    python tools/bench.py --forms fast --no-env                             # fast forms only
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
+import sys
 import time
 
 import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-import train
-from agent import Agent
-from replay import Replay
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if REPO_ROOT not in sys.path:
+    sys.path.insert(0, REPO_ROOT)
+
+import fast  # noqa: E402
+import train  # noqa: E402
+from agent import Agent  # noqa: E402
+from replay import Replay  # noqa: E402
 
 ACTION_DIM = 6  # walker
 
@@ -54,7 +64,10 @@ def make_agent(cfg: train.Config, rep_loss: str, amp: bool, device, compile_step
     model = {name: getattr(cfg, name) for name in train.MODEL_FIELDS} | {"rep_loss": rep_loss}
     obs_space = {"image": ((cfg.image_size, cfg.image_size, 3), np.uint8)}
     agent = Agent(obs_space, ACTION_DIM, model=model, amp=amp).to(device)
-    return agent.compile_steps() if compile_steps else agent
+    if compile_steps:
+        from infra.compile import compile_agent  # as train.py does for --compile
+        compile_agent(agent)
+    return agent
 
 
 def timed_update(agent: Agent, replay: Replay, batch: int, length: int) -> float:
@@ -93,21 +106,25 @@ def matmul_peak(dtype: torch.dtype, device, size: int = 2048, reps: int = 20) ->
 
 
 def bench_updates(cfg, args, device) -> dict:
+    """Update times of every agent × form, for each precision: rows ``{rep}/{precision}/{form}``."""
     results = {}
     for amp in args.precisions:
-        agents = {rep: make_agent(cfg, rep, amp == "bf16", device, args.compile) for rep in args.rep_losses}
-        replays = {rep: fake_replay(agents[rep], cfg, args.batch_length, device) for rep in agents}
-        times = {rep: [] for rep in agents}
-        for round_index in range(args.warmup + args.reps):  # alternate the agents every round
-            for rep, agent in agents.items():
-                seconds = timed_update(agent, replays[rep], args.batch_size, args.batch_length)
+        runs = [(rep, form) for rep in args.rep_losses for form in args.forms]
+        agents = {run: make_agent(cfg, run[0], amp == "bf16", device, args.compile) for run in runs}
+        replays = {run: fake_replay(agents[run], cfg, args.batch_length, device) for run in runs}
+        times = {run: [] for run in runs}
+        for round_index in range(args.warmup + args.reps):  # alternate agents and forms every round
+            for (rep, form), agent in agents.items():
+                with fast.enabled(form == "fast"):
+                    seconds = timed_update(agent, replays[rep, form], args.batch_size, args.batch_length)
                 if round_index >= args.warmup:
-                    times[rep].append(seconds)
-        for rep, agent in agents.items():
-            flops = count_flops(agent, replays[rep], args.batch_size, args.batch_length)
-            median = statistics.median(times[rep])
-            results[f"{rep}/{amp}" + ("+compile" if args.compile else "")] = {
-                "median_s": median, "min_s": min(times[rep]), "times_s": times[rep],
+                    times[rep, form].append(seconds)
+        for (rep, form), agent in agents.items():
+            with fast.enabled(form == "fast"):
+                flops = count_flops(agent, replays[rep, form], args.batch_size, args.batch_length)
+            median = statistics.median(times[rep, form])
+            results[f"{rep}/{amp}/{form}" + ("+compile" if args.compile else "")] = {
+                "median_s": median, "min_s": min(times[rep, form]), "times_s": times[rep, form],
                 "gflop": flops["total"], "gflop_by_op": flops["by_op"],
                 "achieved_gflops": flops["total"] / median,
                 "params": agent.parameter_counts()["total"],
@@ -182,6 +199,8 @@ def main(argv=None) -> dict:
                         help="untimed updates first (the allocator settles over the first few)")
     parser.add_argument("--precisions", default="fp32,bf16", type=lambda s: s.split(","))
     parser.add_argument("--rep-losses", default="r2,dreamer", type=lambda s: s.split(","))
+    parser.add_argument("--forms", default="fast,plain", type=lambda s: s.split(","),
+                        help="fast: fast.enable() (training's default); plain: the definitions (--no-fast)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--no-env", action="store_true", help="skip the collection benchmark")
     parser.add_argument("--no-updates", action="store_true", help="skip the update benchmark (collection only)")
@@ -192,12 +211,14 @@ def main(argv=None) -> dict:
                         help="agent steps per alternating block of the collection timing")
     parser.add_argument("--fast-render", action="store_true")
     parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the per-step modules (Agent.compile_steps); warm-up includes compilation")
+                        help="torch.compile the per-step modules (infra.compile); warm-up includes compilation")
     parser.add_argument("--no-keep-freed-memory", dest="keep_freed_memory", action="store_false",
                         help="leave glibc's default (freed buffers returned to the kernel), to see what "
                              "train.keep_freed_memory changes")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
     args = parser.parse_args(argv)
+    if set(args.forms) - {"fast", "plain"}:
+        parser.error(f"--forms takes fast and/or plain, got {','.join(args.forms)}")
     if not args.no_env:  # a typo in a task name should fail now, not after minutes of updates
         import envs
         for task in args.env_tasks:
@@ -229,16 +250,24 @@ def main(argv=None) -> dict:
     print(f"machine: {info}")
     print(f"matmul peak: fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
     for name, row in updates.items():
-        peak = peaks[name.split("/")[1].split("+")[0]]
-        print(f"update {name:>12}: median {row['median_s']:.3f} s, min {row['min_s']:.3f} s, "
+        peak = peaks[name.split("/")[1]]
+        print(f"update {name:>20}: median {row['median_s']:.3f} s, min {row['min_s']:.3f} s, "
               f"{row['gflop']:.0f} GFLOP, {row['achieved_gflops']:.0f} GFLOP/s "
               f"({100 * row['achieved_gflops'] / peak:.0f}% of peak)")
+    suffix = "+compile" if args.compile else ""
     for amp in args.precisions:
-        key = amp + ("+compile" if args.compile else "")
-        if f"r2/{key}" in updates and f"dreamer/{key}" in updates:
-            ratio = updates[f"dreamer/{key}"]["median_s"] / updates[f"r2/{key}"]["median_s"]
-            result[f"speedup_r2_over_dreamer/{key}"] = ratio
-            print(f"R2-Dreamer is {ratio:.2f}x faster than the decoder baseline ({key})")
+        for form in args.forms:
+            r2, dreamer = updates.get(f"r2/{amp}/{form}{suffix}"), updates.get(f"dreamer/{amp}/{form}{suffix}")
+            if r2 and dreamer:
+                ratio = dreamer["median_s"] / r2["median_s"]
+                result[f"speedup_r2_over_dreamer/{amp}/{form}{suffix}"] = ratio
+                print(f"R2-Dreamer is {ratio:.2f}x faster than the decoder baseline ({amp}, {form}{suffix})")
+        for rep in args.rep_losses:
+            rows = updates.get(f"{rep}/{amp}/fast{suffix}"), updates.get(f"{rep}/{amp}/plain{suffix}")
+            if all(rows):
+                ratio = rows[1]["median_s"] / rows[0]["median_s"]
+                result[f"speedup_fast_over_plain/{rep}/{amp}{suffix}"] = ratio
+                print(f"the fast forms make the {rep} update {ratio:.2f}x faster ({amp}{suffix})")
     for name, value in result.get("collection", {}).items():
         print(f"collection {name}: {value:.2f}" if name.endswith("_vs_bare") else f"collection {name}: {value:.1f}")
     with open(args.json, "w") as handle:
