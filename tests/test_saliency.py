@@ -1,0 +1,310 @@
+"""tools/saliency.py: the perturbation, the scores against a written-out perturbation loop on a
+tiny agent, the shared posterior noise, the command's errors, and a tiny real run (slow)."""
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agent import Agent
+from tools import _common, saliency
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = dict(deter=16, hidden=8, stoch=4, classes=3, blocks=2, depth=2, units=8)
+
+
+def tiny_agent(rep_loss="r2", size=16, seed=0):
+    """A tiny agent that reacts to its image: the actor's and critic's output layers (initialised
+    at or near zero) re-drawn, the posterior's output layer scaled up so that z_t follows e_t."""
+    torch.manual_seed(seed)
+    agent = Agent({"image": ((size, size, 3), np.uint8)}, 2, model={**TINY, "rep_loss": rep_loss})
+    with torch.no_grad():
+        agent.behavior.actor.net[-1].weight.normal_(0.0, 1.0)
+        critic = agent.behavior.critic.net[-1]  # logits peaked on the middle bins: values of order 1
+        critic.weight.normal_(0.0, 2.0)
+        critic.bias.copy_(-0.5 * ((torch.arange(critic.bias.shape[0]) - critic.bias.shape[0] // 2) / 4.0) ** 2)
+        agent.world_model.rssm.posterior_net.net[-1].weight.mul_(100.0)
+    return agent.eval()
+
+
+def tiny_state(agent, seed=1):
+    """A previous state (z_{t−1} one-hot, h_{t−1}, a_{t−1}) with values, and is_first False."""
+    generator = torch.Generator().manual_seed(seed)
+    rssm = agent.world_model.rssm
+    stoch = torch.nn.functional.one_hot(torch.randint(0, rssm.classes, (1, rssm.stoch), generator=generator),
+                                        rssm.classes).float()
+    deter = torch.randn(1, rssm.deter, generator=generator)
+    action = torch.rand(1, agent.action_dim, generator=generator) * 2 - 1
+    return (stoch, deter, action), torch.tensor([False])
+
+
+def tiny_image(size=16, seed=2):
+    generator = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (size, size, 3), generator=generator, dtype=torch.uint8)
+
+
+# ------------------------------------------------------------------------------ naive references
+def mirror(index, size):
+    """Written out: reflect at the edges, edge pixel repeated, as often as needed."""
+    while index < 0 or index >= size:
+        index = -index - 1 if index < 0 else 2 * size - 1 - index
+    return index
+
+
+def naive_blur(image, sigma):
+    """Σ_k Σ_l w_k w_l o[y + k, x + l] pixel by pixel, w ∝ exp(−k²/(2σ²)) for |k| ≤ ⌊4σ + ½⌋."""
+    image = np.asarray(image, np.float64)
+    height, width, channels = image.shape
+    radius = int(4 * sigma + 0.5)
+    weights = [math.exp(-k * k / (2 * sigma * sigma)) for k in range(-radius, radius + 1)]
+    total = sum(weights)
+    weights = [w / total for w in weights]
+    out = np.zeros_like(image)
+    for y in range(height):
+        for x in range(width):
+            for c in range(channels):
+                value = 0.0
+                for a, wy in zip(range(-radius, radius + 1), weights):
+                    for b, wx in zip(range(-radius, radius + 1), weights):
+                        value += wy * wx * image[mirror(y + a, height), mirror(x + b, width), c]
+                out[y, x, c] = value
+    return out
+
+
+@torch.no_grad()
+def naive_scores(agent, image, state, is_first, stride, patch, sigma, seeds):
+    """The perturbation loop of Greydanus et al. written out, one image at a time, through the shipped
+    rssm.obs_step: the same noise for the clean and each perturbed image comes from reseeding torch
+    before every call (the step's own Gumbel sample draws it); ``seeds`` None: the posterior's mode."""
+    rssm, behavior = agent.world_model.rssm, agent.behavior
+    height, width, _ = image.shape
+    blurred = naive_blur(image.numpy(), sigma) if sigma > 0 else image.numpy().astype(np.float64)
+    clean = image.numpy().astype(np.float64)
+
+    def outputs(picture):
+        results = []
+        for seed in (seeds if seeds is not None else [None]):
+            if seed is not None:
+                torch.manual_seed(seed)
+            embed = agent.world_model.encoder({"image": torch.tensor(picture, dtype=torch.float32)[None]})
+            stoch, deter, logits = rssm.obs_step(*state[:2], state[2], embed, is_first)
+            if seed is None:
+                stoch = rssm.dist(logits).mode()
+            feat = rssm.feature(stoch, deter)
+            results.append((behavior.policy(feat).mean[0], behavior.value(feat).mean()[0]))
+        return results
+
+    reference = outputs(clean)
+    actor, critic = [], []
+    for row in range(math.ceil(height / stride)):
+        for col in range(math.ceil(width / stride)):
+            ci, cj = row * stride + (stride - 1) / 2, col * stride + (stride - 1) / 2
+            phi = np.empty_like(clean)
+            for y in range(height):
+                for x in range(width):
+                    m = math.exp(-((y - ci) ** 2 + (x - cj) ** 2) / (2 * patch * patch))
+                    phi[y, x] = clean[y, x] * (1 - m) + blurred[y, x] * m
+            scores = [(0.5 * float(((a0 - a1) ** 2).sum()), 0.5 * float((v0 - v1) ** 2))
+                      for (a0, v0), (a1, v1) in zip(reference, outputs(phi))]
+            actor.append(np.mean([s[0] for s in scores]))
+            critic.append(np.mean([s[1] for s in scores]))
+    return np.array(actor), np.array(critic)
+
+
+# ------------------------------------------------------------------------------ perturbation
+@pytest.mark.parametrize("shape,sigma", [((9, 7, 2), 1.0), ((5, 6, 1), 3.0)])  # σ = 3: R = 12 > the image
+def test_gaussian_blur_matches_written_out_sum(shape, sigma):
+    image = torch.rand(shape, generator=torch.Generator().manual_seed(0)) * 255
+    np.testing.assert_allclose(saliency.gaussian_blur(image, sigma).numpy(), naive_blur(image.numpy(), sigma),
+                               rtol=1e-12, atol=1e-9)
+    assert torch.equal(saliency.gaussian_blur(image, 0.0), image.double())
+
+
+def test_gaussian_blur_equals_scipy_reflect():
+    ndimage = pytest.importorskip("scipy.ndimage")
+    image = torch.rand(20, 17, 3, generator=torch.Generator().manual_seed(1)) * 255
+    expected = ndimage.gaussian_filter(image.double().numpy(), sigma=(3.0, 3.0, 0.0), mode="reflect", truncate=4.0)
+    np.testing.assert_allclose(saliency.gaussian_blur(image, 3.0).numpy(), expected, rtol=1e-10, atol=1e-8)
+
+
+def test_masks_are_unit_gaussians_on_the_grid_in_row_major_order():
+    masks = saliency.gaussian_masks(6, 8, 3, 1.5)  # centres 1, 4 (rows) × 1, 4, 7 (cols)
+    assert masks.shape == (2 * 3, 6, 8)
+    for index, (ci, cj) in enumerate([(r, c) for r in (1.0, 4.0) for c in (1.0, 4.0, 7.0)]):
+        for y in range(6):
+            for x in range(8):
+                expected = math.exp(-((y - ci) ** 2 + (x - cj) ** 2) / (2 * 1.5 ** 2))
+                assert masks[index, y, x].item() == pytest.approx(expected, rel=1e-12)
+        assert masks[index, int(ci), int(cj)].item() == 1.0
+    assert saliency.grid_centres(64, 2)[:3].tolist() == [0.5, 2.5, 4.5]
+
+
+def test_perturb_is_the_blend_written_out():
+    image, blurred = tiny_image(8).double(), torch.rand(8, 8, 3, dtype=torch.float64) * 255
+    masks = torch.rand(3, 8, 8, dtype=torch.float64)
+    out = saliency.perturb(image, blurred, masks)
+    for p in range(3):
+        for y in range(8):
+            for x in range(8):
+                m = masks[p, y, x]
+                expected = image[y, x] * (1 - m) + blurred[y, x] * m
+                torch.testing.assert_close(out[p, y, x], expected.float())
+
+
+# ------------------------------------------------------------------------------ scores
+def test_scores_match_the_perturbation_loop_with_shared_noise():
+    agent = tiny_agent()
+    state, is_first = tiny_state(agent)
+    image = tiny_image()
+    seeds = [11, 12, 13]
+    rssm = agent.world_model.rssm
+    uniforms = []
+    for seed in seeds:  # what obs_step's sample draws right after torch.manual_seed(seed)
+        torch.manual_seed(seed)
+        uniforms.append(torch.rand(1, rssm.stoch, rssm.classes)[0])
+    actor, critic = saliency.saliency_scores(agent, image, state, is_first, saliency.gaussian_masks(16, 16, 4, 2.0),
+                                             1.0, torch.stack(uniforms), chunk=5)
+    naive_actor, naive_critic = naive_scores(agent, image, state, is_first, 4, 2.0, 1.0, seeds)
+    np.testing.assert_allclose(actor.numpy(), naive_actor, rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(critic.numpy(), naive_critic, rtol=1e-4, atol=1e-9)
+    assert (naive_actor > 0).any() and (naive_critic > 0).any(), "the tiny agent must react to some patch"
+
+
+def test_scores_match_the_perturbation_loop_with_the_posterior_mode():
+    agent = tiny_agent(seed=3)
+    state, is_first = tiny_state(agent, seed=4)
+    image = tiny_image(seed=5)
+    actor, critic = saliency.saliency_scores(agent, image, state, is_first, saliency.gaussian_masks(16, 16, 4, 3.0),
+                                             1.0, None)
+    naive_actor, naive_critic = naive_scores(agent, image, state, is_first, 4, 3.0, 1.0, None)
+    np.testing.assert_allclose(actor.numpy(), naive_actor, rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(critic.numpy(), naive_critic, rtol=1e-4, atol=1e-9)
+
+
+def test_an_unchanged_image_scores_zero_only_with_shared_noise():
+    agent = tiny_agent(seed=6)
+    state, is_first = tiny_state(agent, seed=7)
+    image = tiny_image(seed=8)
+    uniforms = saliency.gumbel_uniforms(4, agent.world_model.rssm.stoch, agent.world_model.rssm.classes,
+                                        torch.Generator().manual_seed(0))
+    # σ = 0: blur(o) = o, so every Φ(o, i, j) is o itself.
+    actor, critic = saliency.saliency_scores(agent, image, state, is_first, saliency.gaussian_masks(16, 16, 4, 2.0),
+                                             0.0, uniforms)
+    assert actor.abs().max() < 1e-10 and critic.abs().max() < 1e-10
+    # Fresh noise for each copy (obs_step's own sample) moves z_t for the very same image.
+    images = image.float()[None].expand(64, -1, -1, -1)
+    stoch, deter, action = state
+    embed = agent.world_model.encoder({"image": images})
+    z, _, _ = agent.world_model.rssm.obs_step(stoch.expand(64, -1, -1), deter.expand(64, -1),
+                                              action.expand(64, -1), embed, is_first.expand(64))
+    assert not torch.equal(z, z[:1].expand_as(z))
+
+
+@pytest.mark.parametrize("rep_loss", ["r2", "dreamer", "infonce", "dreamerpro"])
+def test_scores_for_every_rep_loss(rep_loss):
+    agent = tiny_agent(rep_loss, size=32)
+    state, is_first = tiny_state(agent)
+    actor, critic = saliency.saliency_scores(agent, tiny_image(32), state, is_first,
+                                             saliency.gaussian_masks(32, 32, 8, 3.0), 2.0,
+                                             saliency.gumbel_uniforms(2, 4, 3))
+    assert actor.shape == critic.shape == (16,)
+    assert torch.isfinite(actor).all() and torch.isfinite(critic).all() and (actor >= 0).all()
+
+
+def test_kept_frames_and_upsampling_put_each_score_on_its_centre():
+    assert saliency.kept_frames(100, 4) == [12, 37, 62, 87]
+    assert saliency.kept_frames(3, 5) == [0, 1, 2]
+    scores = torch.zeros(4 * 4)
+    scores[1 * 4 + 2] = 1.0  # cell (1, 2) of a 16 × 16 image at stride 4: centre (5.5, 9.5)
+    big = saliency.upsample_scores(scores, (16, 16), 4, 2)  # (32, 32)
+    rows, cols = np.nonzero(big == big.max())
+    assert big.shape == (32, 32)
+    assert rows.mean() == pytest.approx(5.5 * 2 + 0.5) and cols.mean() == pytest.approx(9.5 * 2 + 0.5)
+
+
+# ------------------------------------------------------------------------------ the command
+def run_main(argv, capsys):
+    code = _common.run_tool(saliency.main, argv)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def write_config(folder, **config):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "config.json").write_text(json.dumps({"task": "synthetic_dot", **config}))
+
+
+def test_errors_are_one_line_and_exit_code_2(tmp_path, capsys):
+    cases = []
+    cases.append(([str(tmp_path / "missing")], "no such folder"))
+    (tmp_path / "empty").mkdir()
+    cases.append(([str(tmp_path / "empty")], "not a run folder (no config.json"))
+    write_config(tmp_path / "nockpt", obs="pixels")
+    cases.append(([str(tmp_path / "nockpt")], "no checkpoint.pt"))
+    write_config(tmp_path / "state", obs="state")
+    (tmp_path / "state" / "checkpoint.pt").write_bytes(b"")
+    cases.append(([str(tmp_path / "state")], "--obs state run"))
+    write_config(tmp_path / "broken", obs="pixels")
+    (tmp_path / "broken" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    cases.append(([str(tmp_path / "broken"), "--out", str(tmp_path / "s.png")], "not a readable checkpoint"))
+    cases.append(([str(tmp_path / "broken"), "--out", str(tmp_path / "broken" / "s.png")], "inside the run folder"))
+    cases.append(([str(tmp_path / "broken"), "--stride", "0"], "--stride must be a positive integer"))
+    cases.append(([str(tmp_path / "broken"), "--bogus"], "unrecognized arguments"))
+    for argv, message in cases:
+        code, out, err = run_main(argv, capsys)
+        assert code == 2, (argv, err)
+        assert err.startswith("error: ") and err.count("\n") == 1 and message in err, (argv, err)
+    assert not (tmp_path / "s.png").exists() and not (tmp_path / "broken" / "s.png").exists()
+
+
+def test_help_smoke():
+    result = subprocess.run([sys.executable, "tools/saliency.py", "--help"], cwd=ROOT, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0 and "--patch" in result.stdout and "--samples" in result.stdout
+
+
+# ------------------------------------------------------------------------------ a tiny real run
+def folder_digest(folder):
+    """Every file under the folder: name → (size, mtime, sha256)."""
+    digest = {}
+    for path in sorted(Path(folder).rglob("*")):
+        if path.is_file():
+            stat = path.stat()
+            digest[str(path.relative_to(folder))] = (stat.st_size, stat.st_mtime_ns,
+                                                     hashlib.sha256(path.read_bytes()).hexdigest())
+    return digest
+
+
+def tiny_run(logdir, *flags):
+    command = [sys.executable, "train.py", "--task", "synthetic_dot", "--size", "debug", "--envs", "1",
+               "--steps", "120", "--eval-every", "120", "--eval-episodes", "1", "--batch-size", "2",
+               "--batch-length", "8", "--train-ratio", "4", "--video-every", "0", "--device", "cpu",
+               "--logdir", str(logdir), *flags]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=1800,
+                            env={**os.environ, "PYTHONHASHSEED": "0"})
+    assert result.returncode == 0, result.stderr[-2000:]
+    return logdir
+
+
+@pytest.mark.slow
+def test_tiny_real_runs_r2_and_decoder(tmp_path):
+    for rep_loss in ("r2", "dreamer"):
+        run = tiny_run(tmp_path / rep_loss, "--rep-loss", rep_loss)
+        before = folder_digest(run)
+        out = tmp_path / f"saliency_{rep_loss}.png"
+        result = subprocess.run([sys.executable, "tools/saliency.py", str(run), "--out", str(out), "--frames", "2",
+                                 "--stride", "8", "--samples", "2"], cwd=ROOT, capture_output=True, text=True,
+                                timeout=1200)
+        assert result.returncode == 0, result.stderr[-2000:]
+        lines = result.stdout.splitlines()
+        assert f"rep_loss {rep_loss}" in lines[0] and "greedy episode (seed 0): 51 observations" in lines[0]
+        assert sum(line.startswith("step ") for line in lines) == 2 and lines[-1] == f"wrote {out}"
+        assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert folder_digest(run) == before, "the tool changed the run folder"
