@@ -47,26 +47,32 @@ class Agent(nn.Module):
     Args:
         obs_space: env observation space (image and/or state).
         action_dim: A; discrete: one-hot actions.
-        model: keyword sizes for WorldModel (deter, hidden, stoch, classes, blocks, depth, units).
-        lr, eps, agc, warmup: optimiser settings (paper §3).
+        model: keyword arguments of ``WorldModel`` (sizes deter, hidden, stoch, classes, blocks,
+            depth, units; unimix, free_nats, r2_lambda, bins, rep_loss).
+        behavior: keyword arguments of ``ActorCritic`` (horizon, gamma, lam, entropy,
+            slow_fraction, slow_every, return-normaliser decay and percentiles); its width
+            ``units`` defaults to the world model's.
+        lr, betas, eps: LaProp; agc, agc_pmin: adaptive gradient clipping; warmup: updates of
+            linear learning-rate warm-up (paper §3).
         amp: run the update under bf16 autocast (fp32 weights and optimiser; no loss scaler is
             needed because bf16 has fp32's exponent range — the official code uses fp16 with a
             GradScaler instead).
-        loss_scales: overrides of ``LOSS_SCALES``.
+        loss_scales: overrides of the scales (``LOSS_SCALES``, ``BASELINE_SCALES``).
         augment: "shift" trains on randomly shifted images (±3 px, one shift per sequence:
             the paper's augmentation ablation); "none" (the paper's R2-Dreamer) does not.
     """
 
     def __init__(self, obs_space: dict, action_dim: int, discrete: bool = False, model: dict | None = None,
-                 lr: float = 4e-5, eps: float = 1e-20, agc: float = 0.3, warmup: int = 1000,
-                 horizon: int = 15, amp: bool = False, loss_scales: dict | None = None, augment: str = "none"):
+                 behavior: dict | None = None, lr: float = 4e-5, betas=(0.9, 0.999), eps: float = 1e-20,
+                 agc: float = 0.3, agc_pmin: float = 1e-3, warmup: int = 1000, amp: bool = False,
+                 loss_scales: dict | None = None, augment: str = "none"):
         super().__init__()
         model = dict(model or {})
         self.world_model = WorldModel(obs_space, action_dim, **model)
-        self.behavior = ActorCritic(self.world_model.rssm.feat_size, action_dim, discrete,
-                                    units=model.get("units", 256), horizon=horizon)
+        behavior = {"units": model.get("units", 256), **(behavior or {})}
+        self.behavior = ActorCritic(self.world_model.rssm.feat_size, action_dim, discrete, **behavior)
         self.action_dim, self.discrete = action_dim, discrete
-        self.lr, self.agc, self.warmup, self.amp = lr, agc, warmup, amp
+        self.lr, self.agc, self.agc_pmin, self.warmup, self.amp = lr, agc, agc_pmin, warmup, amp
         scales = dict(LOSS_SCALES)
         rep_loss = self.world_model.rep_loss
         if rep_loss != "r2":
@@ -75,12 +81,15 @@ class Agent(nn.Module):
             if rep_loss == "dreamer":  # a decoder for each observation it has: image and/or state
                 extra = {name: extra[name] for name in obs_space}
             scales.update(extra)
+        unknown = set(loss_scales or {}) - set(scales)
+        if unknown:
+            raise ValueError(f"loss scales {sorted(unknown)} name no loss of this agent ({sorted(scales)})")
         if augment not in ("none", "shift"):
             raise ValueError(f"unknown augment {augment!r}: use 'none' or 'shift'")
         self.augment = augment
         self.scales = {**scales, **(loss_scales or {})}
-        self.trained = [p for p in self.parameters() if p.requires_grad]  # slow critic excluded
-        self.optimizer = LaProp(self.trained, lr=warmup_lr(0, lr, warmup), eps=eps)
+        self.trained = [p for p in self.parameters() if p.requires_grad]  # slow critic, EMA copies excluded
+        self.optimizer = LaProp(self.trained, lr=warmup_lr(0, lr, warmup), betas=betas, eps=eps)
         self.register_buffer("updates", torch.zeros((), dtype=torch.int64))
         self.register_buffer("skipped", torch.zeros((), dtype=torch.int64))
 
@@ -120,7 +129,7 @@ class Agent(nn.Module):
         batch, stoch0, deter0 = self.split_sample(sample)
         dreamerpro = getattr(self.world_model, "dreamerpro", None)
 
-        self.behavior.update_slow_critic()  # before the losses (official order)
+        self.behavior.update_slow_critic(int(self.updates))  # before the losses (official order)
         if dreamerpro is not None:
             dreamerpro.update_ema_(self.world_model.encoder)  # the EMA targets move before the losses
         with self._autocast(device):
@@ -133,13 +142,15 @@ class Agent(nn.Module):
             ac_losses, ac_metrics = self.behavior.loss(traj, scale, post["feat"], batch)
         losses = {**wm_losses, **ac_losses}
         assert losses.keys() == self.scales.keys(), f"loss names {sorted(losses)} != scale names {sorted(self.scales)}"
-        total = sum(self.scales[name] * value.float() for name, value in losses.items())
+        # In float32 at least (bf16 losses under autocast are summed in float32; float64 stays).
+        total = sum(self.scales[name] * value.to(torch.promote_types(value.dtype, torch.float32))
+                    for name, value in losses.items())
 
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         if dreamerpro is not None:
             dreamerpro.zero_frozen_prototype_grad_()  # the prototypes stay put for the first updates
-        grad_norms = clip_grad_agc_(self.trained, self.agc)  # (P,) norms before clipping
+        grad_norms = clip_grad_agc_(self.trained, self.agc, self.agc_pmin)  # (P,) norms before clipping
         finite = torch.isfinite(total) & torch.isfinite(grad_norms).all()
         if bool(finite):
             for group in self.optimizer.param_groups:
@@ -172,7 +183,8 @@ class Agent(nn.Module):
         batch["prev_action"] = sample["action"][:, :-1]  # a_{t−1} goes with o_t
         if self.augment == "shift" and "image" in batch:
             batch["image"] = random_shift(batch["image"])
-        return batch, sample["stoch"][:, 0].float(), sample["deter"][:, 0].float()
+        dtype = next(self.parameters()).dtype  # the context latent in the weights' dtype (float32)
+        return batch, sample["stoch"][:, 0].to(dtype), sample["deter"][:, 0].to(dtype)
 
     def projection_rank(self, sample: dict) -> float:
         """Effective rank of P f_t on a replay sample (the collapse monitor; agents with a projector)."""

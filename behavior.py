@@ -25,8 +25,26 @@ import copy
 import torch
 import torch.nn as nn
 
+from typing import Protocol
+
 from distributions import BoundedNormal, OneHotCategorical, TwoHot, symexp_bins
 from networks import MLP
+
+
+class ImaginationModel(Protocol):
+    r"""What ``ActorCritic.imagine`` needs from a world model (``world_model.WorldModel`` is one).
+
+    ``rssm.img_step(stoch, deter, action)`` → next (stoch (N, S, K), deter (N, D)), the prior step;
+    ``rssm.stoch``, ``rssm.classes``, ``rssm.feat_size``: S, K and F = S·K + D;
+    ``reward_dist(feat)`` → a distribution over (N, H+1) with ``.mean()``;
+    ``cont_prob(feat)`` → (N, H+1) continue probabilities.
+    """
+
+    rssm: nn.Module
+
+    def reward_dist(self, feat: torch.Tensor) -> TwoHot: ...
+
+    def cont_prob(self, feat: torch.Tensor) -> torch.Tensor: ...
 
 
 def lambda_return(reward: torch.Tensor, cont: torch.Tensor, value: torch.Tensor,
@@ -100,7 +118,8 @@ class ReturnNormalizer(nn.Module):
     @torch.no_grad()
     def update(self, ret: torch.Tensor) -> torch.Tensor:
         """Update the EMAs with a batch of returns (any shape); returns the new scale S."""
-        q = torch.quantile(ret.detach().float().flatten(), torch.tensor(self.quantiles, device=ret.device))
+        ret = ret.detach().to(self.low.dtype).flatten()  # float32 (float64 in tests)
+        q = torch.quantile(ret, torch.tensor(self.quantiles, device=ret.device, dtype=ret.dtype))
         # A non-finite batch (an update the NaN guard will skip) must not poison the EMAs.
         finite = torch.isfinite(q).all()
         self.low.copy_(torch.where(finite, self.low.lerp(q[0], 1 - self.decay), self.low))
@@ -114,24 +133,33 @@ class ReturnNormalizer(nn.Module):
 class ActorCritic(nn.Module):
     r"""Actor π(a | f), critic v(f), slow critic v'(f), and the return normaliser (paper §3).
 
+    The update calls, in this order (``agent.Agent.update``): ``update_slow_critic`` (before the
+    losses), ``imagine`` from the detached posteriors, ``ret_norm.update(traj["ret"])`` for the
+    scale S, then ``loss(traj, S, replay_feat, batch)``; the caller sums and backpropagates.
+
     Args:
         feat_size: F; action_dim: A; discrete: one-hot actions instead of a bounded normal.
         units: U (256); layers: hidden layers of actor and critic (3).
         horizon: H (15); gamma: γ (1 − 1/333); lam: λ (0.95); entropy: η (3e-4);
-        slow_fraction: EMA fraction of the slow critic (0.02); unimix: discrete-actor mixture.
+        slow_fraction: EMA fraction of the slow critic (0.02), applied every ``slow_every`` (1)
+        updates; unimix: discrete-actor mixture; bins: two-hot bins of the critic (255);
+        ret_decay, ret_low, ret_high: the return normaliser's EMA decay (0.99) and percentiles
+        (5 %, 95 %).
     """
 
     def __init__(self, feat_size: int, action_dim: int, discrete: bool = False, units: int = 256,
                  layers: int = 3, horizon: int = 15, gamma: float = 1 - 1 / 333, lam: float = 0.95,
-                 entropy: float = 3e-4, slow_fraction: float = 0.02, unimix: float = 0.01, bins: int = 255):
+                 entropy: float = 3e-4, slow_fraction: float = 0.02, slow_every: int = 1,
+                 unimix: float = 0.01, bins: int = 255, ret_decay: float = 0.99, ret_low: float = 0.05,
+                 ret_high: float = 0.95):
         super().__init__()
         self.discrete, self.unimix = discrete, unimix
         self.horizon, self.gamma, self.lam, self.entropy = horizon, gamma, lam, entropy
-        self.slow_fraction = slow_fraction
+        self.slow_fraction, self.slow_every = slow_fraction, slow_every
         self.actor = MLP(feat_size, units, layers, action_dim if discrete else 2 * action_dim, outscale=0.01)
         self.critic = MLP(feat_size, units, layers, bins, outscale=0.0)  # starts predicting 0
         self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)  # not optimised
-        self.ret_norm = ReturnNormalizer()
+        self.ret_norm = ReturnNormalizer(ret_decay, ret_low, ret_high)
         self.register_buffer("bins", symexp_bins(bins), persistent=False)
 
     def policy(self, feat: torch.Tensor):
@@ -146,12 +174,15 @@ class ActorCritic(nn.Module):
         return TwoHot((self.slow_critic if slow else self.critic)(feat), self.bins)
 
     @torch.no_grad()
-    def update_slow_critic(self):
-        r"""θ' ← f θ + (1 − f) θ' with f = 0.02, once per update before the losses (paper §3)."""
-        torch._foreach_lerp_(list(self.slow_critic.parameters()), list(self.critic.parameters()), self.slow_fraction)
+    def update_slow_critic(self, updates: int = 0):
+        r"""θ' ← f θ + (1 − f) θ' with f = 0.02, before the losses of every ``slow_every``-th update
+        (every update in the paper's runs; ``updates`` counts the completed ones)."""
+        if updates % self.slow_every == 0:
+            for slow, online in zip(self.slow_critic.parameters(), self.critic.parameters()):
+                slow.lerp_(online, self.slow_fraction)
 
     @torch.no_grad()
-    def imagine(self, world_model, stoch: torch.Tensor, deter: torch.Tensor) -> dict:
+    def imagine(self, world_model: ImaginationModel, stoch: torch.Tensor, deter: torch.Tensor) -> dict:
         r"""Roll out H steps of the prior from N start states, acting with π (paper §3).
 
         Runs without gradient, with the current world-model and actor weights. At each of the

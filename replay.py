@@ -12,28 +12,18 @@ training data, and the action fed to the RSSM with o_t is the stored a_{t−1}. 
 ``write_latents`` stores the fresh posteriors of positions 1 … T, so later slices that start there
 get a better context latent (as the official code does).
 
-Persistence (so that a resumed run keeps its data). With a ``directory``, every step is
-also written to disk as it is collected: each ``chunk_steps`` steps of all envs become one
-compressed ``chunk-<first>-<end>.npz`` (global step indices, end exclusive) of the fields that
-never change after ``add`` (observations, action, reward, flags). The latents (z, h), which the
-write-back keeps changing, are written whole by ``save_latents`` at each checkpoint. Every file is
-written to a temporary name, flushed, fsync'ed and renamed, so a crash never leaves a partial file
-under a real name; ``load`` rebuilds the ring as it was at the checkpoint from the chunks (skipping
-what is missing or unreadable, with a warning) and ``prune`` removes files the ring no longer needs.
+A run that must survive a crash uses ``infra.replay_files.PersistentReplay``, the same ring
+that also writes its steps to disk as they are collected.
 
 Depends on numpy and torch only.
 """
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 import torch
 
 LATENT_FIELDS = ("stoch", "deter")  # rewritten after each update; the rest never changes after add
-CHUNK_BYTES = 32 << 20  # default chunk size: about 32 MB of step data per file
 
 
 class Replay:
@@ -46,12 +36,9 @@ class Replay:
             {"image": ((64, 64, 3), torch.uint8), "action": ((6,), torch.float32), ...}.
         device: where the storage lives (the training device on CUDA, the CPU otherwise).
         seed: seed of the sampling generator.
-        directory: where to write the steps as they are collected (None: memory only).
-        chunk_steps: steps per env in one chunk file (default: about ``CHUNK_BYTES`` per file).
     """
 
-    def __init__(self, capacity: int, num_envs: int, spec: dict, device="cpu", seed: int = 0,
-                 directory=None, chunk_steps: int | None = None):
+    def __init__(self, capacity: int, num_envs: int, spec: dict, device="cpu", seed: int = 0):
         self.length = capacity // num_envs  # L, steps per env column
         if self.length < 2:
             raise ValueError(f"replay capacity {capacity} is too small for {num_envs} envs")
@@ -65,12 +52,6 @@ class Replay:
         self.size = 0  # filled steps per column
         self.added = 0  # steps added per column since the run began: global index of the next step
         self.rng = np.random.default_rng(seed)
-        self.directory = Path(directory) if directory is not None else None
-        self.saved = 0  # global index up to which the steps are in chunk files
-        if chunk_steps is None:
-            fixed = {name: value for name, value in spec.items() if name not in LATENT_FIELDS}
-            chunk_steps = CHUNK_BYTES // max(1, num_envs * self.bytes_per_step(fixed))
-        self.chunk_steps = max(1, min(int(chunk_steps), self.length))
 
     @staticmethod
     def bytes_per_step(spec: dict) -> int:
@@ -88,8 +69,6 @@ class Replay:
         self.pos = (self.pos + 1) % self.length
         self.size = min(self.size + 1, self.length)
         self.added += 1
-        if self.directory is not None and self.added - self.saved >= self.chunk_steps:
-            self.flush()
 
     def can_sample(self, length: int) -> bool:
         return self.size >= length + 1
@@ -122,169 +101,20 @@ class Replay:
         self.data["stoch"][time, env] = stoch.detach().to(self.device, self.data["stoch"].dtype)
         self.data["deter"][time, env] = deter.detach().to(self.device, self.data["deter"].dtype)
 
-    def state_dict(self) -> dict:
-        """Ring position, fill, steps added and the sampling generator (the data is on disk)."""
-        return {"pos": self.pos, "size": self.size, "added": self.added, "rng": self.rng.bit_generator.state}
 
-    # ---------------------------------------------------------------------------- persistence
-    def _slots(self, first: int, end: int) -> torch.Tensor:
-        """Ring indices of the global steps first … end − 1."""
-        return torch.arange(first, end, device=self.device) % self.length
+def replay_spec(obs_space: dict, action_dim: int, stoch: int, classes: int, deter: int) -> dict:
+    r"""What the replay stores per step (paper §3): the observation, a_t, r_t, the episode flags and
+    the filtering posterior (z_t, h_t) that gives later slices their context latent.
 
-    def flush(self) -> None:
-        """Write the steps added since the last flush to chunk files (at most ``chunk_steps`` each)."""
-        if self.directory is None:
-            return
-        self.directory.mkdir(parents=True, exist_ok=True)
-        while self.saved < self.added:
-            first, end = self.saved, min(self.added, self.saved + self.chunk_steps)
-            slots = self._slots(first, end)
-            arrays = {name: store[slots].cpu().numpy() for name, store in self.data.items()
-                      if name not in LATENT_FIELDS}  # each (n, num_envs, ...)
-            atomic_write(self.directory / f"chunk-{first:012d}-{end:012d}.npz",
-                         lambda handle: np.savez_compressed(handle, **arrays))
-            self.saved = end
-
-    def save_latents(self) -> str:
-        """Write the stored (z, h) of the ring, oldest step first; returns the files' prefix.
-
-        Called at each checkpoint, after ``flush``. The prefix names the global step the snapshot
-        ends at, so a crash between writing it and writing the checkpoint leaves the previous
-        snapshot (still named by the previous checkpoint) intact.
-        """
-        prefix = f"latents-{self.added:012d}"
-        self.directory.mkdir(parents=True, exist_ok=True)
-        slots = self._slots(self.added - self.size, self.added)
-        for name in LATENT_FIELDS:
-            atomic_write(self.directory / f"{prefix}-{name}.npy",
-                         lambda handle: _write_npy(handle, self.data[name], slots))
-        return prefix
-
-    def load(self, state: dict, latents: str | None) -> list[str]:
-        r"""Rebuild the ring as it was when ``state`` (a ``state_dict``) was saved; returns warnings.
-
-        Reads the chunk files of the last min(size, length) global steps before ``state["added"]``,
-        newest first, and stops at the first one that is missing or unreadable: the ring then
-        holds fewer (but contiguous) steps. The latents come from the snapshot ``latents``; if it
-        cannot be read they stay zero. Reads only; ``prune`` cleans up afterwards.
-        """
-        warnings = []
-        added = int(state["added"])
-        lowest = added - min(int(state["size"]), self.length)
-        chunks = {end: (first, path) for first, end, path in self._chunk_files() if end <= added}
-        cursor = added
-        while cursor > lowest:  # walk back from the newest step
-            if cursor not in chunks:
-                warnings.append(f"replay: no chunk file ends at step {cursor}; keeping {added - cursor} steps per env")
-                break
-            first, path = chunks[cursor]
-            try:
-                with np.load(path) as arrays:
-                    part = {name: arrays[name] for name in self.data if name not in LATENT_FIELDS}
-                take = max(first, lowest)
-                for name, array in part.items():
-                    expected = (cursor - first, *self.data[name].shape[1:])
-                    if array.shape != expected:
-                        raise ValueError(f"{name} has shape {array.shape}, expected {expected}")
-                    self.data[name][self._slots(take, cursor)] = torch.as_tensor(
-                        array[take - first:]).to(self.device, self.data[name].dtype)
-            except Exception as exc:  # a damaged or foreign file: keep what is readable
-                warnings.append(f"replay: skipping unreadable {path.name} ({type(exc).__name__}: {exc}); "
-                                f"keeping {added - cursor} steps per env")
-                break
-            cursor = take
-        self.added = self.saved = added
-        self.pos, self.size = added % self.length, added - cursor
-        self.rng.bit_generator.state = state["rng"]
-        for name in LATENT_FIELDS:  # zero unless the snapshot below restores them
-            self.data[name][self._slots(cursor, added)] = 0
-        if latents is not None and self.size:
-            saved_first = added - int(state["size"])  # the snapshot holds steps saved_first … added − 1
-            try:
-                for name in LATENT_FIELDS:
-                    array = np.load(self.directory / f"{latents}-{name}.npy", mmap_mode="r")
-                    if array.shape != (int(state["size"]), *self.data[name].shape[1:]):
-                        raise ValueError(f"shape {array.shape}")
-                    rows = np.array(array[cursor - saved_first:])  # a writable copy of the memmap
-                    self.data[name][self._slots(cursor, added)] = torch.as_tensor(rows).to(
-                        self.device, self.data[name].dtype)
-            except Exception as exc:
-                warnings.append(f"replay: latents snapshot {latents} unreadable ({type(exc).__name__}: {exc}); "
-                                "the stored latents restart from zero")
-        return warnings
-
-    def prune(self, keep_latents: str | None = None) -> None:
-        """Delete files the ring does not need: chunks wholly before the ring or after ``added``,
-        latents snapshots other than ``keep_latents``, and temporary files left by a crash."""
-        if self.directory is None or not self.directory.is_dir():
-            return
-        oldest = self.added - self.size
-        for first, end, path in self._chunk_files():
-            if end <= oldest or end > self.added:
-                path.unlink()
-        for path in self.directory.iterdir():
-            stale_latents = path.name.startswith("latents-") and not (
-                keep_latents and path.name.startswith(keep_latents + "-"))
-            if stale_latents or path.name.endswith(".tmp"):
-                path.unlink()
-
-    def _chunk_files(self) -> list:
-        """(first, end, path) of every chunk file in the directory (names that do not parse are ignored)."""
-        found = []
-        if self.directory is not None and self.directory.is_dir():
-            for path in self.directory.glob("chunk-*-*.npz"):
-                try:
-                    first, end = (int(part) for part in path.stem.split("-")[1:])
-                except ValueError:
-                    continue
-                if first < end:
-                    found.append((first, end, path))
-        return found
-
-
-def _write_npy(handle, store: torch.Tensor, slots: torch.Tensor, rows: int = 4096) -> None:
-    """Write store[slots] as one .npy array, a few thousand rows at a time (bounded host memory)."""
-    shape = (len(slots), *store.shape[1:])
-    dtype = np.dtype(str(store.dtype).replace("torch.", ""))
-    np.lib.format.write_array_header_1_0(handle, {"descr": np.lib.format.dtype_to_descr(dtype),
-                                                 "fortran_order": False, "shape": shape})
-    for start in range(0, len(slots), rows):
-        handle.write(store[slots[start:start + rows]].cpu().numpy().tobytes())
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(handle)`` on a temporary file, then flush, fsync and rename it to ``path``.
-
-    A crash leaves either the old file or the new one, never a torn file. Also used by
-    checkpoint.py (this module imports nothing of the project, so the helper lives here).
+    Args:
+        obs_space: env observation space, name → (shape, numpy dtype).
+        action_dim: A; stoch, classes: S, K; deter: D.
+    Returns:
+        field name → (shape, torch dtype), the ``spec`` of ``Replay``.
     """
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # a failed write leaves the old file and no temporary one
-        raise
-    os.replace(tmp, path)
-
-
-def available_memory(device) -> int | None:
-    """Bytes that can still be allocated on ``device``: free GPU memory on CUDA; on the CPU,
-    MemAvailable of /proc/meminfo (else free pages from os.sysconf); None when unknown."""
-    device = torch.device(device)
-    if device.type == "cuda":
-        return int(torch.cuda.mem_get_info(device)[0])
-    try:
-        with open("/proc/meminfo") as handle:
-            for line in handle:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
+    dtypes = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float32): torch.float32}
+    spec = {key: (tuple(shape), dtypes[np.dtype(dtype)]) for key, (shape, dtype) in obs_space.items()}
+    spec.update({"action": ((action_dim,), torch.float32), "reward": ((), torch.float32),
+                 "is_first": ((), torch.bool), "is_last": ((), torch.bool), "is_terminal": ((), torch.bool),
+                 "stoch": ((stoch, classes), torch.float32), "deter": ((deter,), torch.float32)})
+    return spec

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-import checkpoint
+from infra import checkpoint, files, signals
 import train
-from replay import Replay
+from infra.replay_files import PersistentReplay
+from replay import replay_spec
 
 ENVS = 2
 
@@ -20,14 +21,14 @@ ENVS = 2
 # ------------------------------------------------------------------------------ files
 def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path):
     path = tmp_path / "file.bin"
-    checkpoint.atomic_write(path, lambda handle: handle.write(b"old"))
+    files.atomic_write(path, lambda handle: handle.write(b"old"))
 
     def broken(handle):
         handle.write(b"half of the new")
         raise OSError("disk full")
 
     with pytest.raises(OSError):
-        checkpoint.atomic_write(path, broken)
+        files.atomic_write(path, broken)
     assert path.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file.bin"]  # no temporary file left
 
@@ -35,8 +36,8 @@ def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path):
 def test_truncate_and_fsync_file(tmp_path):
     path = tmp_path / "metrics.jsonl"
     path.write_text('{"step": 0}\n{"step": 2}\n')
-    assert checkpoint.fsync_file(path) == 24 and checkpoint.fsync_file(tmp_path / "absent") == 0
-    checkpoint.truncate(path, 12)
+    assert files.fsync_file(path) == 24 and files.fsync_file(tmp_path / "absent") == 0
+    files.truncate(path, 12)
     assert path.read_text() == '{"step": 0}\n'
 
 
@@ -78,7 +79,7 @@ def test_rng_state_round_trip_restores_every_generator():
 # ------------------------------------------------------------------------------ signals
 def test_stop_signals_set_a_flag_then_a_second_signal_interrupts():
     before = signal.getsignal(signal.SIGTERM)
-    with checkpoint.StopSignals() as stop:
+    with signals.StopSignals() as stop:
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.signal == signal.SIGTERM  # the process is still here
         with pytest.raises(KeyboardInterrupt):
@@ -106,7 +107,7 @@ def random_step(rng):
 def filled_replay(directory, steps, length=20, chunk_steps=6, seed=0):
     """A replay on disk with ``steps`` random steps and a few latent write-backs, then saved."""
     rng = np.random.default_rng(seed)
-    replay = Replay(length * ENVS, ENVS, spec(), seed=seed, directory=directory, chunk_steps=chunk_steps)
+    replay = PersistentReplay(length * ENVS, ENVS, spec(), seed=seed, directory=directory, chunk_steps=chunk_steps)
     for _ in range(steps):
         replay.add(random_step(rng))
     for _ in range(3):
@@ -132,7 +133,7 @@ def assert_same_rows(a, b):
 def test_replay_reloads_exactly_with_latents_and_generator(tmp_path, steps):
     replay, latents = filled_replay(tmp_path, steps)
     state = replay.state_dict()
-    fresh = Replay(20 * ENVS, ENVS, spec(), seed=99, directory=tmp_path, chunk_steps=6)
+    fresh = PersistentReplay(20 * ENVS, ENVS, spec(), seed=99, directory=tmp_path, chunk_steps=6)
     assert fresh.load(state, latents) == []
     assert (fresh.pos, fresh.size, fresh.added) == (replay.pos, replay.size, replay.added)
     assert_same_rows(replay, fresh)
@@ -143,7 +144,7 @@ def test_replay_reloads_exactly_with_latents_and_generator(tmp_path, steps):
 def test_replay_keeps_the_newest_steps_before_an_unreadable_chunk(tmp_path):
     replay, latents = filled_replay(tmp_path, 18, chunk_steps=6)  # chunks 0-6, 6-12, 12-18
     (tmp_path / f"chunk-{6:012d}-{12:012d}.npz").write_bytes(b"torn")
-    fresh = Replay(20 * ENVS, ENVS, spec(), directory=tmp_path, chunk_steps=6)
+    fresh = PersistentReplay(20 * ENVS, ENVS, spec(), directory=tmp_path, chunk_steps=6)
     warnings = fresh.load(replay.state_dict(), latents)
     assert len(warnings) == 1 and "unreadable" in warnings[0]
     assert fresh.size == 6 and fresh.added == 18  # only the newest chunk, contiguous with now
@@ -164,7 +165,7 @@ def test_replay_ignores_temporary_files_and_steps_after_the_checkpoint(tmp_path)
     for _ in range(6):  # steps collected after the checkpoint by a run that then crashed
         replay.add(random_step(rng))
     assert (tmp_path / f"chunk-{12:012d}-{18:012d}.npz").exists()
-    fresh = Replay(20 * ENVS, ENVS, spec(), directory=tmp_path, chunk_steps=6)
+    fresh = PersistentReplay(20 * ENVS, ENVS, spec(), directory=tmp_path, chunk_steps=6)
     assert fresh.load(state, latents) == [] and fresh.added == 12 and fresh.size == 12
     fresh.prune(keep_latents=latents)
     names = sorted(p.name for p in tmp_path.iterdir())
@@ -174,7 +175,7 @@ def test_replay_ignores_temporary_files_and_steps_after_the_checkpoint(tmp_path)
 
 def test_replay_loads_into_a_smaller_capacity_keeping_the_newest_steps(tmp_path):
     replay, latents = filled_replay(tmp_path, 20, chunk_steps=6)
-    small = Replay(8 * ENVS, ENVS, spec(), directory=tmp_path, chunk_steps=6)
+    small = PersistentReplay(8 * ENVS, ENVS, spec(), directory=tmp_path, chunk_steps=6)
     assert small.load(replay.state_dict(), latents) == []
     assert small.size == 8 and small.pos == 20 % 8
     assert_same_rows(replay_tail(replay, 8), small)
@@ -199,10 +200,10 @@ def test_restored_agent_and_replay_continue_bit_exactly(tmp_path):
     cfg = debug_config(tmp_path)
     obs_space = {"image": ((16, 16, 3), np.dtype(np.uint8))}
     device = torch.device("cpu")
-    spec_ = train.replay_spec(obs_space, 2, cfg)
+    spec_ = replay_spec(obs_space, 2, cfg.stoch, cfg.classes, cfg.deter)
     torch.manual_seed(0)
     agent = train.build_agent(cfg, obs_space, 2, device)
-    replay = Replay(40, 1, spec_, directory=tmp_path / "replay", chunk_steps=8)
+    replay = PersistentReplay(40, 1, spec_, directory=tmp_path / "replay", chunk_steps=8)
     rng = np.random.default_rng(0)
     state = agent.initial_state(1, device)
     for t in range(30):
@@ -220,7 +221,7 @@ def test_restored_agent_and_replay_continue_bit_exactly(tmp_path):
     saved = checkpoint.load(tmp_path / "checkpoint.pt")
     torch.manual_seed(1)  # a differently initialised agent, as in a new process
     other = train.build_agent(cfg, obs_space, 2, device)
-    other_replay = Replay(40, 1, spec_, seed=7, directory=tmp_path / "replay", chunk_steps=8)
+    other_replay = PersistentReplay(40, 1, spec_, seed=7, directory=tmp_path / "replay", chunk_steps=8)
     assert checkpoint.restore(saved, other, other_replay, tmp_path / "checkpoint.pt") == []
 
     for name, value in agent.state_dict().items():
@@ -248,7 +249,7 @@ def test_restore_refuses_weights_of_another_shape(tmp_path):
     cfg = debug_config(tmp_path)
     obs_space = {"image": ((16, 16, 3), np.dtype(np.uint8))}
     agent = train.build_agent(cfg, obs_space, 2, torch.device("cpu"))
-    replay = Replay(40, 1, train.replay_spec(obs_space, 2, cfg), directory=tmp_path / "replay")
+    replay = PersistentReplay(40, 1, replay_spec(obs_space, 2, cfg.stoch, cfg.classes, cfg.deter), directory=tmp_path / "replay")
     state = checkpoint.agent_state(agent)
     name = next(iter(state))
     saved = {"agent": {**state, name: torch.zeros(3)}, "optimizer": agent.optimizer.state_dict(),

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 
-import checkpoint
+from infra import checkpoint
 import envs
 import train
 from replay import Replay

@@ -41,12 +41,13 @@ def test_size_preset_then_explicit_flags():
 
 
 def test_keep_freed_memory_is_on_by_default_and_applies_on_glibc():
-    """The glibc setting of the README's allocator note: on unless --no-keep-freed-memory."""
+    """The glibc allocator setting (docs/speed.md): on unless --no-keep-freed-memory."""
     import platform
     assert train.parse_args([]).keep_freed_memory is True
     assert train.parse_args(["--no-keep-freed-memory"]).keep_freed_memory is False
     if platform.libc_ver()[0] == "glibc":
-        assert train.keep_freed_memory() is True  # mallopt accepted both settings
+        from infra.memory import keep_freed_memory
+        assert keep_freed_memory() is True  # mallopt accepted both settings
 
 
 def dataclasses_frozen_error():
@@ -206,3 +207,19 @@ def test_update_schedule_matches_the_official_trainer(tmp_path, monkeypatch):
     assert ours == expected
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     assert state["agent"]["updates"] == sum(expected)
+
+
+def test_a_second_trainer_on_the_same_folder_stops_with_one_line(tmp_path, capsys):
+    """While one train.py holds the run folder's lock, another on the same --logdir exits with code
+    2 and one error line, and the first one's files stay as they were."""
+    import fcntl
+    holder = open(tmp_path / ".lock", "w")
+    fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running trainer holds it
+    (tmp_path / "metrics.jsonl").write_text('{"step": 0}\n')
+    code = train.cli(["--task", "synthetic_dot", "--size", "debug", "--envs", "1", "--steps", "100",
+                      "--batch-size", "2", "--batch-length", "4", "--image-size", "16", "--replay-capacity", "400",
+                      "--logdir", str(tmp_path)])
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert code == 2 and len(errors) == 1 and "another train.py is running" in errors[0]
+    assert (tmp_path / "metrics.jsonl").read_text() == '{"step": 0}\n'
+    holder.close()

@@ -1,8 +1,8 @@
-r"""Crash-safe checkpoints and the pieces a resumed run needs (DESIGN §5, issue 5).
+r"""Crash-safe checkpoints and the pieces a resumed run needs (docs/runs.md).
 
 A checkpoint is one torch file, written atomically: temporary file, flush, fsync, rename. A crash
 at any moment (kill -9 included) leaves the previous checkpoint or the new one, never a torn file.
-``train.save_checkpoint`` fills it with:
+``write`` fills it with:
 
     format         FORMAT below; a file without it was not written by train.py
     agent          Agent.state_dict(): weights, slow critic, return normaliser, update/skip counts
@@ -16,26 +16,23 @@ at any moment (kill -9 included) leaves the previous checkpoint or the new one, 
     config         the run's Config as a dict
 
 Also here: the run folder around it (``check_logdir``, ``read`` to resume, ``prepare`` to bring a
-folder back to its checkpoint), and ``StopSignals``, which turns SIGTERM/SIGINT into a flag the
-training loop checks at a safe point. Depends on numpy and torch only; the agent and the replay
-are used through their methods (state_dict, flush, save_latents, load, prune).
+folder back to its checkpoint). Depends on numpy and torch only; the agent and the replay
+(``infra.replay_files.PersistentReplay``) are used through their methods (state_dict, flush,
+save_latents, load, prune).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import random
-import signal
 import sys
 import tempfile
-import threading
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from replay import atomic_write  # one atomic writer for checkpoints and replay chunks
+from infra.files import atomic_write, fsync_file, truncate
 
 FORMAT = 1
 KEYS = ("format", "agent", "optimizer", "counters", "rng", "replay", "metrics_bytes", "config")
@@ -71,24 +68,6 @@ def load(path: Path) -> dict:
         found = sorted(state)[:5] if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(f"{path} was not written by this train.py (format {FORMAT}; found {found}): {advice}")
     return state
-
-
-def truncate(path: Path, length: int) -> None:
-    """Cut ``path`` to its first ``length`` bytes, atomically (copy to a temporary file, rename)."""
-    path = Path(path)
-    with open(path, "rb") as source:
-        head = source.read(length)
-    atomic_write(path, lambda handle: handle.write(head))
-
-
-def fsync_file(path: Path) -> int:
-    """Make an appended-to file durable; returns its length in bytes (0 when it does not exist)."""
-    try:
-        with open(path, "rb+") as handle:
-            os.fsync(handle.fileno())
-            return os.fstat(handle.fileno()).st_size
-    except FileNotFoundError:
-        return 0
 
 
 # ---------------------------------------------------------------------------------- run folder
@@ -216,53 +195,3 @@ def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-# ---------------------------------------------------------------------------------- signals
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-class StopSignals:
-    """Within ``with StopSignals() as stop:`` SIGINT/SIGTERM set ``stop.signal`` instead of killing.
-
-    The training loop checks ``stop.signal`` at a safe point, saves a checkpoint and exits with
-    128 + signal number (130 for Ctrl-C, 143 for SIGTERM). A second signal raises
-    KeyboardInterrupt at once (exit without a new checkpoint). Outside the main thread (where
-    Python cannot install handlers) this does nothing.
-    """
-
-    def __init__(self):
-        self.signal = None
-        self._previous = {}
-
-    def _handle(self, signum, frame):
-        if self.signal is not None:
-            raise KeyboardInterrupt
-        self.signal = signum  # no printing here: the handler may interrupt a write to stderr
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {sig: signal.signal(sig, self._handle) for sig in STOP_SIGNALS}
-        return self
-
-    def __exit__(self, *exc):
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-        return False
-
-
-class IgnoreStopSignals:
-    """Ignore SIGINT/SIGTERM while starting env worker processes: they inherit the ignored
-    disposition, so a Ctrl-C or a SIGTERM to the process group leaves them alive until the main
-    process has saved its checkpoint and closes them."""
-
-    def __enter__(self):
-        self._previous = {}
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in STOP_SIGNALS}
-        return self
-
-    def __exit__(self, *exc):
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-        return False

@@ -1,0 +1,66 @@
+r"""What a run writes as it goes: metrics.jsonl, TensorBoard (when installed), a progress bar.
+
+``metrics.jsonl`` has one JSON object a line, ``{"step": <frames>, <name>: <value>, ...}`` with
+namespaced names (``eval/return``, ``train/loss/r2``, ...). The console shows a tqdm bar with
+frames/s, the update count, the ETA and the last evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+
+class Logger:
+    """metrics.jsonl (+ TensorBoard when installed) and the progress bar.
+
+    A resumed run passes ``start`` (the checkpoint's frame): the bar's rate counts from there, and
+    TensorBoard drops the events after it that the interrupted run had written.
+    """
+
+    def __init__(self, logdir: Path, total: int, start: int = 0):
+        self.path = Path(logdir) / "metrics.jsonl"
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            self.writer = SummaryWriter(str(logdir), purge_step=start + 1 if start else None)
+        except Exception:  # tensorboard is optional
+            self.writer = None
+        # Redrawn at most once a second on a terminal, once a minute in a log file.
+        self.bar = tqdm(total=total, initial=start, unit="frame", unit_scale=True, dynamic_ncols=True,
+                        file=sys.stderr, mininterval=1.0 if sys.stderr.isatty() else 60.0, smoothing=0.05)
+
+    def write(self, step: int, metrics: dict) -> None:
+        """Append one record; evaluations also show on the progress bar."""
+        with open(self.path, "a") as handle:
+            handle.write(json.dumps({"step": step, **metrics}) + "\n")
+        if self.writer is not None:
+            for name, value in metrics.items():
+                self.writer.add_scalar(name, value, step)
+            self.writer.flush()
+        if "eval/return" in metrics:
+            self.bar.set_postfix_str(f"eval {metrics['eval/return']:.1f}", refresh=False)
+
+    def video(self, name: str, frames, step: int, fps: int = 25) -> None:
+        """Add a (T, H, W, 3) uint8 video to TensorBoard when it is installed (with moviepy)."""
+        if self.writer is None:
+            return
+        import torch
+        try:
+            self.writer.add_video(name, torch.as_tensor(frames).permute(0, 3, 1, 2)[None], step, fps=fps)
+            self.writer.flush()
+        except Exception:  # add_video needs moviepy; the video file in the run folder is the record
+            pass
+
+    def progress(self, step: int, updates: int) -> None:
+        """Move the bar to frame ``step``."""
+        if step > self.bar.n:
+            self.bar.update(step - self.bar.n)
+        self.bar.set_description(f"{updates} updates", refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.writer is not None:
+            self.writer.close()

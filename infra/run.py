@@ -1,0 +1,376 @@
+r"""The run around Algorithm 1: folder, envs, resume, checkpoints, signals, logging, skip counting.
+
+``train.train`` reads as the paper's loop; everything it needs that the paper does not describe
+sits behind the ``Run`` object here, whose methods say what they do:
+
+    with Run(cfg, build_agent) as run:          # folder checked, checkpoint read, envs started,
+        ...                                     # agent and replay built (and restored)
+        run.evaluation_due() / run.evaluated(result)    # at frame 0 and every eval_every; checkpoint
+        run.stop_if_signalled()                         # SIGINT/SIGTERM: checkpoint, then Stopped
+        run.collected(obs)                              # frames, episodes, training returns
+        run.updated(metrics, sample)                    # skip counting, train-metric records
+
+Nothing in the run folder is written before the checkpoint, the envs, the model and the replay
+have all been checked, so bad input leaves an earlier run's files as they were (docs/runs.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime
+import json
+import random
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from infra import checkpoint
+from infra.cli import ConfigError
+from infra.files import atomic_write
+from infra.logger import Logger
+from infra.memory import available_memory
+from infra.replay_files import PersistentReplay
+from infra.signals import IgnoreStopSignals, StopSignals
+from replay import replay_spec
+
+
+class Stopped(Exception):
+    """SIGINT/SIGTERM arrived; a checkpoint was saved. ``exit_code`` is 128 + the signal number."""
+
+    def __init__(self, signum: int, step: int, logdir: Path):
+        super().__init__(f"stopped by {signal.Signals(signum).name} at frame {step}: checkpoint saved in "
+                         f"{logdir}; run the same command again to resume")
+        self.exit_code = 128 + signum
+
+
+class NonFiniteUpdates(RuntimeError):
+    """Too many consecutive updates had a NaN/Inf loss or gradient; the run stopped."""
+
+
+@dataclasses.dataclass
+class Progress:
+    """The loop's counters (the update count lives in the agent); saved in every checkpoint."""
+
+    step: int = 0  # environment frames so far, action repeat included
+    iteration: int = 0  # loop iterations: one agent step in every env
+    episodes: int = 0  # finished training episodes
+    training: bool = False  # the update schedule has started (train.updates_due)
+    last_update_frame: float = -1.0  # frame the train-ratio schedule last counted from (−1: not yet)
+    next_eval: int = 0  # frame of the next evaluation and checkpoint
+    next_log: int = 0  # frame of the next train-metrics record
+    skips_in_a_row: int = 0  # consecutive updates skipped for a non-finite loss or gradient
+
+
+# ------------------------------------------------------------------------------- checks
+def resolve_device(name: str) -> torch.device:
+    """``--device`` → torch.device ("auto": CUDA when a GPU is visible); ConfigError otherwise."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ConfigError(f"unknown --device {name!r}: use auto, cpu, cuda or cuda:N") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {name} asked for CUDA, but no GPU is visible: use --device cpu")
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"unsupported --device {name!r}: use auto, cpu, cuda or cuda:N")
+    return device
+
+
+def check_replay_memory(cfg, spec: dict, device: torch.device) -> None:
+    """Stop now if the full replay cannot fit (it fills lazily, so the OOM would come hours later)."""
+    per_step = PersistentReplay.bytes_per_step(spec)
+    needed, free = cfg.replay_capacity // cfg.envs * cfg.envs * per_step, available_memory(device)
+    if free is not None and needed > free:
+        raise ConfigError(
+            f"the replay needs {needed / 2**30:.1f} GiB ({cfg.replay_capacity:,} transitions × {per_step:,} bytes) "
+            f"but {free / 2**30:.1f} GiB is available on {device}: lower --replay-capacity to at most "
+            f"{free // per_step:,} (or use --obs state, a smaller --image-size or --size)")
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+# ------------------------------------------------------------------------------- envs
+@contextlib.contextmanager
+def env_setup_errors():
+    """A failure to start the envs or render their first frame (infra/rendering.py says which
+    packages or MUJOCO_GL a missing rendering backend needs, in one line) becomes a ConfigError."""
+    try:
+        yield
+    except (RuntimeError, ImportError, OSError) as exc:
+        raise ConfigError((str(exc).strip().splitlines() or [type(exc).__name__])[0]) from None
+
+
+def open_envs(cfg, seed: int, count: int):
+    """``count`` envs of the task, env i seeded seed + i; their worker processes ignore SIGINT and
+    SIGTERM (the main process checkpoints, then closes them)."""
+    import envs
+    kwargs = dict(obs=cfg.obs, size=(cfg.image_size, cfg.image_size), action_repeat=cfg.action_repeat,
+                  fast_render=cfg.fast_render)
+    with env_setup_errors(), IgnoreStopSignals():
+        return envs.VectorEnv(cfg.task, seed, count, **kwargs)
+
+
+def env_seed(cfg, step: int) -> int:
+    """Seed of env 0: ``seed`` for a fresh run. The envs' state cannot be checkpointed, so a run
+    resumed at frame ``step`` starts new episodes, from a seed drawn from (seed, step) so that
+    it does not replay the episodes the run began with."""
+    if step == 0:
+        return cfg.seed
+    return int(np.random.SeedSequence([cfg.seed, step]).generate_state(1)[0] % 2**30)
+
+
+def to_device(data: dict, device: torch.device) -> dict:
+    """numpy or torch arrays → tensors on the device (images stay uint8)."""
+    return {key: torch.as_tensor(value).to(device, non_blocking=True) for key, value in data.items()}
+
+
+def report_model(cfg, agent) -> None:
+    """Print the config and the parameter counts to stderr."""
+    print(json.dumps(dataclasses.asdict(cfg)), file=sys.stderr)
+    counts = agent.parameter_counts()
+    print("parameters: " + ", ".join(f"{name} {count:,}" for name, count in counts.items()), file=sys.stderr)
+    ema = getattr(agent.world_model, "dreamerpro", None)
+    if ema is not None:
+        frozen = sum(p.numel() for m in (ema.ema_encoder, ema.ema_obs_proj) for p in m.parameters())
+        print(f"not trained: EMA encoder and projection {frozen:,} (targets), slow critic "
+              f"{sum(p.numel() for p in agent.behavior.slow_critic.parameters()):,}", file=sys.stderr)
+
+
+# ------------------------------------------------------------------------------- the run
+class Run:
+    """Everything around Algorithm 1 for one run folder; a context manager (see the module docstring).
+
+    Args:
+        cfg: the run's ``train.Config``.
+        build_agent: callable(cfg, obs_space, action_dim, device) → Agent.
+        must_match: Config fields a resumed run must share with its checkpoint.
+    """
+
+    def __init__(self, cfg, build_agent, must_match):
+        self.cfg, self.device = cfg, resolve_device(cfg.device)
+        self.logdir = checkpoint.check_logdir(Path(cfg.logdir or f"runs/{cfg.task}/{datetime.datetime.now():%Y%m%d-%H%M%S}"))
+        self.config = dataclasses.asdict(cfg)
+        counter_names = [item.name for item in dataclasses.fields(Progress)]
+        self.saved = checkpoint.read(self.logdir, self.config, must_match, counter_names)  # None: fresh
+        self.progress = Progress(next_log=cfg.log_every)
+        if self.saved:
+            self.progress = Progress(**{name: self.saved["counters"][name] for name in counter_names})
+        self.complete = self.progress.step >= cfg.steps
+        self.build_agent = build_agent
+        self.train_envs = self.eval_envs = self.logger = None
+        self.result, self.scores, self.saved_at = {}, np.zeros(cfg.envs), None
+        self._stop = StopSignals()
+
+    def __enter__(self):
+        if self.complete:
+            return self
+        cfg, p = self.cfg, self.progress
+        try:
+            self.train_envs = open_envs(cfg, env_seed(cfg, p.step), cfg.envs)
+            self.eval_envs = open_envs(cfg, env_seed(cfg, p.step), min(cfg.eval_episodes, cfg.envs))
+            with env_setup_errors():
+                self.obs = self.train_envs.reset()  # new episodes, after a resume too (env state is not saved)
+            envs_ = self.train_envs
+            self.agent = self.build_agent(cfg, envs_.obs_space, envs_.action_dim, self.device)
+            report_model(cfg, self.agent)
+            spec = replay_spec(envs_.obs_space, envs_.action_dim, cfg.stoch, cfg.classes, cfg.deter)
+            replay_device = self.device if cfg.replay_on_device else torch.device("cpu")
+            check_replay_memory(cfg, spec, replay_device)
+            self.replay = PersistentReplay(cfg.replay_capacity, cfg.envs, spec, device=replay_device,
+                                           seed=cfg.seed, directory=self.logdir / "replay")
+            if self.saved:
+                for warning in checkpoint.restore(self.saved, self.agent, self.replay, self.logdir / "checkpoint.pt"):
+                    print(f"warning: {warning}", file=sys.stderr)
+                print(f"resuming at frame {p.step} ({int(self.agent.updates)} updates, {len(self.replay)} replay "
+                      "steps); the envs start new episodes", file=sys.stderr)
+            self._lock = lock_logdir(self.logdir)  # one trainer per run folder
+            checkpoint.prepare(self.logdir, self.config, self.saved, self.replay)  # the first write to the logdir
+            self.logger = Logger(self.logdir, cfg.steps, start=p.step)
+            if self.saved:
+                checkpoint.set_rng_state(self.saved["rng"])  # last: nothing since the checkpoint has drawn
+            self._stop.__enter__()
+        except BaseException:
+            self._close_envs()
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.__exit__(*exc)
+        if getattr(self, "_lock", None) is not None:
+            self._lock.close()  # releases the lock
+        if self.logger is not None:
+            self.logger.close()
+        self._close_envs()
+        return False
+
+    def _close_envs(self):
+        for env in (self.train_envs, self.eval_envs):
+            if env is not None:
+                env.close()
+
+    @property
+    def stop(self) -> StopSignals:
+        """The signal flag; ``stop.signal`` is set once SIGINT/SIGTERM arrived."""
+        return self._stop
+
+    def to_device(self, data: dict) -> dict:
+        return to_device(data, self.device)
+
+    # --------------------------------------------------------------------------- evaluation
+    def evaluation_due(self) -> bool:
+        """At frame 0, every ``eval_every`` frames and at the end."""
+        return self.progress.step >= self.progress.next_eval or self.progress.step >= self.cfg.steps
+
+    def video_due(self) -> bool:
+        """Every ``video_every``-th evaluation (the first included) records a video."""
+        count = self.progress.next_eval // self.cfg.eval_every  # evaluations so far
+        return self.cfg.video_every > 0 and count % self.cfg.video_every == 0
+
+    def evaluated(self, result: dict | None) -> None:
+        """Record an evaluation (None: a signal cut it short), its video if any, and checkpoint."""
+        if result is None:
+            return
+        p = self.progress
+        frames = result.pop("frames", None)
+        if frames is not None:
+            path = write_video(self.logdir / "videos" / f"{p.step:08d}", frames)
+            self.logger.video("eval/video", frames, p.step)
+            print(f"\nwrote {path}", file=sys.stderr)
+        self.result = result
+        self.logger.write(p.step, result)
+        while p.next_eval <= p.step:
+            p.next_eval += self.cfg.eval_every
+        self.save_checkpoint()
+
+    def save_checkpoint(self) -> None:
+        """Checkpoint the agent, the replay, the counters and the random generators."""
+        counters = {**dataclasses.asdict(self.progress), "updates": int(self.agent.updates)}
+        checkpoint.write(self.logdir, self.agent, self.replay, counters, self.config, self.logdir / "metrics.jsonl")
+        self.saved_at = self.progress.step
+
+    def stop_if_signalled(self) -> None:
+        """At a safe point (counters, replay and agent agree): checkpoint and raise ``Stopped``."""
+        if self._stop.signal is not None:
+            if self.saved_at != self.progress.step:
+                self.save_checkpoint()
+            raise Stopped(self._stop.signal, self.progress.step, self.logdir)
+
+    # --------------------------------------------------------------------------- collection
+    def collected(self, obs: dict) -> None:
+        """Count the frames of this iteration (an env that returned its reset observation added
+        none) and log the training episodes that ended."""
+        p = self.progress
+        p.step += self.cfg.action_repeat * int((~obs["is_first"]).sum())
+        p.iteration += 1
+        self.scores += obs["reward"]
+        for index in np.flatnonzero(obs["is_last"]):
+            p.episodes += 1
+            self.logger.write(p.step, {"episode/return": float(self.scores[index])})
+            self.scores[index] = 0.0
+        self.logger.progress(p.step, int(self.agent.updates))
+
+    # --------------------------------------------------------------------------- updates
+    def updated(self, metrics: dict, sample: dict) -> bool:
+        """Book an update: True if it was applied (its latents may go back to the replay), False if
+        the agent skipped it (non-finite loss or gradient; ``max_skips`` in a row stop the run).
+        Writes the train metrics every ``log_every`` frames, with the collapse monitor."""
+        p, agent = self.progress, self.agent
+        finite = bool(metrics["opt/finite"])
+        if finite:
+            p.skips_in_a_row = 0
+        else:
+            p.skips_in_a_row += 1
+            self.logger.write(p.step, {"opt/skipped": int(agent.skipped), "opt/skips_in_a_row": p.skips_in_a_row})
+            if p.skips_in_a_row >= self.cfg.max_skips:
+                raise self.non_finite_stop(sample)
+        if p.step >= p.next_log:
+            if hasattr(agent.world_model, "projector"):  # the collapse monitor, on this batch
+                metrics[f"wm/{self.cfg.rep_loss}/effective_rank"] = agent.projection_rank(self.to_device(sample))
+            self.logger.write(p.step, {f"train/{k}": v for k, v in metrics.items()}
+                              | {"opt/updates": int(agent.updates), "opt/skipped": int(agent.skipped)})
+            while p.next_log <= p.step:
+                p.next_log += self.cfg.log_every
+        return finite
+
+    def non_finite_stop(self, sample: dict) -> NonFiniteUpdates:
+        """Save the offending batch for inspection; the last checkpoint (before the skips) stays."""
+        path = self.logdir / "nonfinite_batch.pt"
+        atomic_write(path, lambda handle: torch.save({k: v.cpu() for k, v in sample.items()}, handle))
+        p = self.progress
+        return NonFiniteUpdates(
+            f"{p.skips_in_a_row} consecutive updates had a non-finite loss or gradient (frame {p.step}, "
+            f"after {int(self.agent.updates)} good updates): saved the last batch to {path}; "
+            f"{self.logdir / 'checkpoint.pt'} is the last good checkpoint (a lower --lr may help)")
+
+
+def lock_logdir(logdir: Path):
+    """An exclusive lock on ``logdir``/.lock for the life of the run: a second train.py on the same
+    folder stops with one line instead of writing over the first one's files."""
+    import fcntl
+    logdir.mkdir(parents=True, exist_ok=True)
+    handle = open(logdir / ".lock", "w")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.close()
+        raise ConfigError(f"another train.py is running in {logdir}: wait for it, or use another --logdir") from None
+    return handle
+
+
+def dry_run(cfg, build_agent) -> dict:
+    """Render one observation, run one full update on a batch made of it, report the time."""
+    import time
+    from replay import Replay
+    device = resolve_device(cfg.device)
+    env = open_envs(cfg, cfg.seed, 1)
+    try:
+        with env_setup_errors():
+            obs = env.reset()
+    finally:
+        env.close()
+    agent = build_agent(cfg, env.obs_space, env.action_dim, device)
+    report_model(cfg, agent)
+    spec = replay_spec(env.obs_space, env.action_dim, cfg.stoch, cfg.classes, cfg.deter)
+    if "image" in obs:
+        image = obs["image"][0]
+        print(f"rendered one observation: image {image.shape} {image.dtype}, mean {image.mean():.1f}", file=sys.stderr)
+    replay = Replay(cfg.batch_length + 1, 1, spec, device=device, seed=cfg.seed)
+    state = agent.initial_state(1, device)
+    obs_t = to_device(obs, device)
+    for _ in range(cfg.batch_length + 1):
+        action, state = agent.act(obs_t, state)
+        replay.add({**obs_t, "action": action, "stoch": state[0], "deter": state[1]})
+    sample = replay.sample(cfg.batch_size, cfg.batch_length)
+    times = []
+    for _ in range(2):  # the first update includes one-time allocation (and compilation)
+        start = time.perf_counter()
+        metrics, _, _ = agent.update(sample)
+        times.append(time.perf_counter() - start)
+    print(f"update time: first {times[0]:.2f} s, second {times[1]:.2f} s "
+          f"(B={cfg.batch_size}, T={cfg.batch_length}, device {device}); loss {metrics['loss/total']:.3f}",
+          file=sys.stderr)
+    return {"update_seconds": times[-1], **metrics}
+
+
+def write_video(stem: Path, frames: np.ndarray, scale: int = 4, fps: int = 25) -> Path:
+    r"""Write (T, H, W, 3) uint8 frames, each pixel repeated ``scale`` × ``scale`` times, as
+    ``stem``.mp4 (imageio with its ffmpeg) or, where ffmpeg is missing, ``stem``.gif."""
+    import imageio.v2 as imageio
+    frames = np.asarray(frames).repeat(scale, 1).repeat(scale, 2)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path = stem.with_suffix(".mp4")
+        imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1)
+    except Exception:  # no ffmpeg plugin or binary: an animated GIF needs only pillow
+        path = stem.with_suffix(".gif")
+        imageio.mimwrite(path, list(frames), duration=1 / fps, loop=0)
+    return path

@@ -1,0 +1,82 @@
+"""train.Config is the one hyperparameter sheet: the model modules' own defaults equal it, every
+field is a --flag whose help shows its default, and build_agent hands every number down."""
+
+import dataclasses
+import inspect
+
+import pytest
+import torch
+
+import train
+from agent import LOSS_SCALES, Agent
+from behavior import ActorCritic, ReturnNormalizer
+from optim import LaProp, clip_grad_agc_, warmup_lr
+from rssm import RSSM
+from world_model import WorldModel
+
+CFG = train.Config()
+
+
+def defaults(function) -> dict:
+    return {name: p.default for name, p in inspect.signature(function).parameters.items()
+            if p.default is not inspect.Parameter.empty}
+
+
+def test_module_defaults_equal_the_config():
+    world_model = defaults(WorldModel.__init__)
+    for name in ("unimix", "free_nats", "r2_lambda", "bins", "rep_loss", *train.MODEL_FIELDS):
+        assert world_model[name] == getattr(CFG, name), name
+    rssm = defaults(RSSM.__init__)
+    for name in ("deter", "hidden", "stoch", "classes", "blocks", "unimix"):
+        assert rssm[name] == getattr(CFG, name), name
+    behavior = defaults(ActorCritic.__init__)
+    assert behavior["gamma"] == pytest.approx(1 - 1 / CFG.discount_horizon, rel=1e-15)
+    pairs = {"horizon": "horizon", "lam": "return_lambda", "entropy": "entropy",
+             "slow_fraction": "slow_critic_fraction", "slow_every": "slow_critic_every", "unimix": "unimix",
+             "bins": "bins", "ret_decay": "return_decay", "ret_low": "return_low", "ret_high": "return_high",
+             "units": "units"}
+    for module_name, config_name in pairs.items():
+        assert behavior[module_name] == getattr(CFG, config_name), module_name
+    assert defaults(ReturnNormalizer.__init__) == {"decay": CFG.return_decay, "low": CFG.return_low,
+                                                   "high": CFG.return_high}
+    optimizer = defaults(LaProp.__init__)
+    assert (optimizer["lr"], tuple(optimizer["betas"]), optimizer["eps"]) == (CFG.lr, (CFG.beta1, CFG.beta2), CFG.eps)
+    assert defaults(clip_grad_agc_) == {"clip": CFG.agc, "pmin": CFG.agc_pmin}
+    assert defaults(warmup_lr) == {"lr": CFG.lr, "warmup": CFG.warmup}
+    agent = defaults(Agent.__init__)
+    assert (agent["lr"], tuple(agent["betas"]), agent["eps"], agent["agc"], agent["agc_pmin"], agent["warmup"]) == \
+        (CFG.lr, (CFG.beta1, CFG.beta2), CFG.eps, CFG.agc, CFG.agc_pmin, CFG.warmup)
+    assert agent["augment"] == CFG.augment
+    assert LOSS_SCALES == {name: getattr(CFG, f"scale_{name}") for name in LOSS_SCALES}
+    assert train.SIZES[CFG.size] == {name: getattr(CFG, name) for name in train.MODEL_FIELDS}
+
+
+def test_every_field_is_a_flag_whose_help_shows_its_default(capsys):
+    with pytest.raises(SystemExit):
+        train.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for item in dataclasses.fields(train.Config):
+        flag = "--" + item.name.replace("_", "-")
+        assert flag in text, flag
+        if item.name not in train.MODEL_FIELDS:
+            assert f"(default {item.default})" in text, item.name
+    cfg = train.parse_args(["--scale-r2", "0.1", "--discount-horizon", "100", "--no-fast", "--beta1", "0.5"])
+    assert (cfg.scale_r2, cfg.discount_horizon, cfg.fast, cfg.beta1) == (0.1, 100.0, False, 0.5)
+
+
+def test_build_agent_hands_every_number_to_the_modules():
+    """Non-default values of the sheet reach the modules (an ablation is one flag away)."""
+    cfg = train.Config(size="debug", **train.SIZES["debug"], unimix=0.02, free_nats=0.5, r2_lambda=1e-3,
+                       scale_r2=0.1, scale_repval=0.2, horizon=7, discount_horizon=100.0, return_lambda=0.9,
+                       entropy=1e-3, slow_critic_fraction=0.05, slow_critic_every=2, return_low=0.1,
+                       return_high=0.9, return_decay=0.9, lr=1e-4, beta1=0.8, beta2=0.99, eps=1e-8, agc=0.5,
+                       agc_pmin=1e-2, warmup=10)
+    agent = train.build_agent(cfg, {"image": ((64, 64, 3), torch.uint8)}, 3, torch.device("cpu"))
+    wm, ac = agent.world_model, agent.behavior
+    assert (wm.rssm.unimix, wm.free_nats, wm.r2_lambda) == (0.02, 0.5, 1e-3)
+    assert (agent.scales["r2"], agent.scales["repval"]) == (0.1, 0.2)
+    assert (ac.horizon, ac.gamma, ac.lam, ac.entropy) == (7, pytest.approx(0.99), 0.9, 1e-3)
+    assert (ac.slow_fraction, ac.slow_every, ac.ret_norm.decay, ac.ret_norm.quantiles) == (0.05, 2, 0.9, (0.1, 0.9))
+    group = agent.optimizer.param_groups[0]
+    assert (group["betas"], group["eps"]) == ((0.8, 0.99), 1e-8)
+    assert (agent.lr, agent.agc, agent.agc_pmin, agent.warmup) == (1e-4, 0.5, 1e-2, 10)

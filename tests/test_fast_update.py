@@ -1,0 +1,42 @@
+"""One whole update in float64 gives the same losses, gradients and new weights with the fast forms
+(``fast.enable()``, training's default) and with the plain forms the code defines (``--no-fast``)."""
+
+import pytest
+import torch
+
+import agent as agent_module
+import fast
+from agent import Agent
+from test_agent import DEBUG, OBS, A, B, T, random_replay
+
+
+@pytest.mark.parametrize("rep_loss", ["r2", "dreamer"])
+def test_fast_and_plain_updates_agree_in_float64(rep_loss, monkeypatch):
+    torch.manual_seed(0)
+    agents = [Agent(OBS, A, model={**DEBUG, "rep_loss": rep_loss}).double() for _ in range(2)]
+    agents[1].load_state_dict(agents[0].state_dict())
+    sample = random_replay(agents[0]).sample(B, T)
+    sample = {k: v.double() if v.is_floating_point() else v for k, v in sample.items()}
+    grads = []
+    real_clip = agent_module.clip_grad_agc_
+
+    def recording_clip(params, *args):
+        grads.append([p.grad.clone() for p in params])
+        return real_clip(params, *args)
+
+    monkeypatch.setattr(agent_module, "clip_grad_agc_", recording_clip)
+    results = []
+    for agent, flag in zip(agents, (True, False)):
+        with fast.enabled(flag):
+            torch.manual_seed(1)  # the same Gumbel and action noise
+            results.append(agent.update(sample))
+    (fast_metrics, fast_stoch, fast_deter), (plain_metrics, plain_stoch, plain_deter) = results
+    for name in fast_metrics:
+        if name.startswith("loss/"):
+            assert fast_metrics[name] == pytest.approx(plain_metrics[name], rel=1e-9, abs=1e-12), name
+    torch.testing.assert_close(fast_deter, plain_deter, rtol=1e-10, atol=1e-12)
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-12)
+    assert any(g.abs().sum() > 0 for g in grads[0])
+    for a, b in zip(agents[0].trained, agents[1].trained):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-12)
