@@ -12,15 +12,18 @@ from tools import bench
 
 def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
     out = tmp_path / "bench.json"
+    threads = torch.get_num_threads()
     result = bench.main(["--size", "debug", "--reps", "1", "--warmup", "1", "--batch-size", "4",
                          "--batch-length", "8", "--env-tasks", "synthetic_dot", "--env-counts", "1",
-                         "--env-steps", "20", "--json", str(out)])
+                         "--env-steps", "20", "--threads", "1", "--json", str(out)])
+    assert torch.get_num_threads() == 1 == result["info"]["cpus"]
+    torch.set_num_threads(threads)
     printed = capsys.readouterr().out
     names = [f"{rep}/{amp}/{form}" for rep in ("r2", "dreamer") for amp in ("fp32", "bf16") for form in ("fast", "plain")]
     assert sorted(result["updates"]) == sorted(names)
     for name in names:
         row = result["updates"][name]
-        assert row["median_s"] > 0 and row["min_s"] <= row["median_s"]
+        assert row["median_s"] > 0 and row["min_s"] <= row["median_s"] and row["cpu_median_s"] > 0
         assert row["gflop"] > 0 and row["achieved_gflops"] > 0
         assert name in printed
     updates = result["updates"]
@@ -44,6 +47,7 @@ def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
     (["--env-tasks", "walker_wlak"], "walker_wlak"),
     (["--device", "cuda"], "no GPU is visible"),
     (["--forms", "fast,quick"], "--forms"),
+    (["--threads", "-1"], "--threads"),
 ])
 def test_bench_bad_input_is_one_error_line_before_any_work(argv, message, capsys, monkeypatch):
     if "cuda" in argv and torch.cuda.is_available():

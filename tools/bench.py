@@ -36,7 +36,10 @@ if REPO_ROOT not in sys.path:
 import fast  # noqa: E402
 import train  # noqa: E402
 from agent import Agent  # noqa: E402
-from replay import Replay  # noqa: E402
+from infra.cli import ConfigError  # noqa: E402
+from infra.memory import keep_freed_memory  # noqa: E402
+from infra.run import resolve_device  # noqa: E402
+from replay import Replay, replay_spec  # noqa: E402
 
 ACTION_DIM = 6  # walker
 
@@ -44,7 +47,7 @@ ACTION_DIM = 6  # walker
 def fake_replay(agent: Agent, cfg: train.Config, batch_length: int, device) -> Replay:
     """A replay filled with random data of the real shapes (enough steps for several slices)."""
     obs_space = {"image": ((cfg.image_size, cfg.image_size, 3), np.uint8)}
-    spec = train.replay_spec(obs_space, ACTION_DIM, cfg)
+    spec = replay_spec(obs_space, ACTION_DIM, cfg.stoch, cfg.classes, cfg.deter)
     steps, envs = 4 * (batch_length + 1), 4
     replay = Replay(steps * envs, envs, spec, device=device, seed=0)
     gen = torch.Generator().manual_seed(0)
@@ -70,14 +73,17 @@ def make_agent(cfg: train.Config, rep_loss: str, amp: bool, device, compile_step
     return agent
 
 
-def timed_update(agent: Agent, replay: Replay, batch: int, length: int) -> float:
+def timed_update(agent: Agent, replay: Replay, batch: int, length: int) -> tuple[float, float]:
+    """Wall-clock and process CPU seconds of one update with its latent write-back. (On a CPU
+    shared with other jobs the CPU time drifts less than the wall clock; with one thread it is
+    the update's own work.)"""
     sample = replay.sample(batch, length)
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     _, stoch, deter = agent.update(sample)
     replay.write_latents(sample, stoch, deter)
     if stoch.is_cuda:
         torch.cuda.synchronize()
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - start_cpu
 
 
 def count_flops(agent: Agent, replay: Replay, batch: int, length: int) -> dict:
@@ -112,19 +118,21 @@ def bench_updates(cfg, args, device) -> dict:
         runs = [(rep, form) for rep in args.rep_losses for form in args.forms]
         agents = {run: make_agent(cfg, run[0], amp == "bf16", device, args.compile) for run in runs}
         replays = {run: fake_replay(agents[run], cfg, args.batch_length, device) for run in runs}
-        times = {run: [] for run in runs}
+        times, cpu_times = {run: [] for run in runs}, {run: [] for run in runs}
         for round_index in range(args.warmup + args.reps):  # alternate agents and forms every round
             for (rep, form), agent in agents.items():
                 with fast.enabled(form == "fast"):
-                    seconds = timed_update(agent, replays[rep, form], args.batch_size, args.batch_length)
+                    seconds, cpu_seconds = timed_update(agent, replays[rep, form], args.batch_size, args.batch_length)
                 if round_index >= args.warmup:
                     times[rep, form].append(seconds)
+                    cpu_times[rep, form].append(cpu_seconds)
         for (rep, form), agent in agents.items():
             with fast.enabled(form == "fast"):
                 flops = count_flops(agent, replays[rep, form], args.batch_size, args.batch_length)
             median = statistics.median(times[rep, form])
             results[f"{rep}/{amp}/{form}" + ("+compile" if args.compile else "")] = {
                 "median_s": median, "min_s": min(times[rep, form]), "times_s": times[rep, form],
+                "cpu_median_s": statistics.median(cpu_times[rep, form]),
                 "gflop": flops["total"], "gflop_by_op": flops["by_op"],
                 "achieved_gflops": flops["total"] / median,
                 "params": agent.parameter_counts()["total"],
@@ -202,6 +210,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--forms", default="fast,plain", type=lambda s: s.split(","),
                         help="fast: fast.enable() (training's default); plain: the definitions (--no-fast)")
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch intra-op threads (0: torch's default); 1 on a CPU shared with other jobs")
     parser.add_argument("--no-env", action="store_true", help="skip the collection benchmark")
     parser.add_argument("--no-updates", action="store_true", help="skip the update benchmark (collection only)")
     parser.add_argument("--env-tasks", default="walker_walk", type=lambda s: s.split(","))
@@ -214,11 +224,13 @@ def main(argv=None) -> dict:
                         help="torch.compile the per-step modules (infra.compile); warm-up includes compilation")
     parser.add_argument("--no-keep-freed-memory", dest="keep_freed_memory", action="store_false",
                         help="leave glibc's default (freed buffers returned to the kernel), to see what "
-                             "train.keep_freed_memory changes")
+                             "infra.memory.keep_freed_memory changes")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
     args = parser.parse_args(argv)
     if set(args.forms) - {"fast", "plain"}:
         parser.error(f"--forms takes fast and/or plain, got {','.join(args.forms)}")
+    if args.threads < 0:
+        parser.error(f"--threads must be 0 (torch's default) or more, got {args.threads}")
     if not args.no_env:  # a typo in a task name should fail now, not after minutes of updates
         import envs
         for task in args.env_tasks:
@@ -227,10 +239,12 @@ def main(argv=None) -> dict:
             except ValueError as exc:
                 parser.error(str(exc))
     try:
-        device = train.resolve_device(args.device)
-    except train.ConfigError as exc:
+        device = resolve_device(args.device)
+    except ConfigError as exc:
         parser.error(str(exc))
-    kept = device.type == "cpu" and args.keep_freed_memory and train.keep_freed_memory()  # as train.py does
+    kept = device.type == "cpu" and args.keep_freed_memory and keep_freed_memory()  # as train.py does
+    if args.threads:
+        torch.set_num_threads(args.threads)
     cfg = train.Config(**train.SIZES[args.size])
     info = {"machine": platform.processor() or platform.machine(), "cpus": torch.get_num_threads(),
             "torch": torch.__version__, "device": str(device), "size": args.size,
@@ -252,7 +266,7 @@ def main(argv=None) -> dict:
     for name, row in updates.items():
         peak = peaks[name.split("/")[1]]
         print(f"update {name:>20}: median {row['median_s']:.3f} s, min {row['min_s']:.3f} s, "
-              f"{row['gflop']:.0f} GFLOP, {row['achieved_gflops']:.0f} GFLOP/s "
+              f"CPU {row['cpu_median_s']:.3f} s, {row['gflop']:.0f} GFLOP, {row['achieved_gflops']:.0f} GFLOP/s "
               f"({100 * row['achieved_gflops'] / peak:.0f}% of peak)")
     suffix = "+compile" if args.compile else ""
     for amp in args.precisions:
