@@ -138,23 +138,30 @@ class RSSM(nn.Module):
         stoch = self.dist(self.prior_logits(deter)).sample().to(deter.dtype)
         return stoch, deter
 
-    def observe(self, embed, prev_action, is_first, stoch, deter):
+    def observe(self, stoch, deter, prev_action, embed, is_first):
         r"""Run the posterior over a sequence from a start state (paper §3).
 
             for t = 1 … T:  (z_t, h_t) = obs_step(z_{t−1}, h_{t−1}, a_{t−1}, e_t, is_first_t)
 
-        The prior logits are computed afterwards, in one batch, from every posterior h_t:
-        they are needed only for the KL. (``fast.enable()`` wraps this loop so that each layer
-        applied at every step forms its weight gradient in one matmul: fast/weight_tape.py.)
+        The arguments come in ``obs_step``'s order, each with a time axis after the batch one
+        (the start state has none). The prior logits are computed afterwards, in one batch, from
+        every posterior h_t: they are needed only for the KL. (``fast.enable()`` wraps this loop
+        so that each layer applied at every step forms its weight gradient in one matmul:
+        fast/weight_tape.py.)
 
         Args:
-            embed: (B, T, E) encoder outputs.
-            prev_action: (B, T, A) the action taken *before* observation t (a_{t−1}).
-            is_first: (B, T) episode starts.
             stoch, deter: (B, S, K), (B, D) the state before step 0 (the replay context latent).
+            prev_action: (B, T, A) the action taken *before* observation t (a_{t−1}).
+            embed: (B, T, E) encoder outputs.
+            is_first: (B, T) episode starts.
         Returns:
             dict of stoch (B, T, S, K), deter (B, T, D), post_logits and prior_logits (B, T, S, K).
         """
+        batch, time = embed.shape[:2]
+        assert stoch.shape == (batch, self.stoch, self.classes) and deter.shape == (batch, self.deter), \
+            f"start state {tuple(stoch.shape)}, {tuple(deter.shape)} does not fit a batch of {batch}"
+        assert prev_action.shape[:2] == (batch, time) and is_first.shape == (batch, time), \
+            f"prev_action {tuple(prev_action.shape)} and is_first {tuple(is_first.shape)} must be (B, T, …) = ({batch}, {time}, …)"
         stochs, deters, logits = [], [], []
         for t in range(embed.shape[1]):
             stoch, deter, logit = self.obs_step(stoch, deter, prev_action[:, t], embed[:, t], is_first[:, t])

@@ -129,8 +129,8 @@ class WorldModel(nn.Module):
                                              if k in batch})
             embed_aug = self.encoder(views)  # (2B, T, E)
             stoch0, deter0 = context
-            post_aug = self.rssm.observe(embed_aug, views["prev_action"], views["is_first"],
-                                         stoch0.repeat(2, 1, 1), deter0.repeat(2, 1))
+            post_aug = self.rssm.observe(stoch0.repeat(2, 1, 1), deter0.repeat(2, 1), views["prev_action"],
+                                         embed_aug, views["is_first"])
             feat_aug = self.rssm.feature(post_aug["stoch"], post_aug["deter"])  # (2B, T, F)
             losses, metrics = self.dreamerpro.losses(views, embed_aug, feat_aug)
             return losses, {f"dreamerpro/{k}": v for k, v in metrics.items()}
@@ -152,7 +152,7 @@ class WorldModel(nn.Module):
         Returns a scalar tensor; only for the agents with a projector (r2, infonce).
         """
         embed = self.encoder(batch)
-        post = self.rssm.observe(embed, batch["prev_action"], batch["is_first"], stoch, deter)
+        post = self.rssm.observe(stoch, deter, batch["prev_action"], embed, batch["is_first"])
         feat = self.rssm.feature(post["stoch"], post["deter"])
         return effective_rank(self.projector(feat.reshape(-1, feat.shape[-1])))
 
@@ -176,7 +176,7 @@ class WorldModel(nn.Module):
                 the replay value loss backpropagates through ``feat`` (paper §3).
         """
         embed = self.encoder(batch)  # (B, T, E)
-        post = self.rssm.observe(embed, batch["prev_action"], batch["is_first"], stoch, deter)
+        post = self.rssm.observe(stoch, deter, batch["prev_action"], embed, batch["is_first"])
         feat = self.rssm.feature(post["stoch"], post["deter"])  # (B, T, F)
         dyn, rep = kl_loss(post["post_logits"], post["prior_logits"], self.free_nats)  # (B, T)
         rep_losses, rep_metrics = self.representation_loss(batch, post, feat, embed, (stoch, deter))

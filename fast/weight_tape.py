@@ -166,8 +166,8 @@ def compiled(rssm: RSSM) -> bool:
             or any(getattr(m, "_compiled_call_impl", None) is not None for m in rssm.modules()))
 
 
-def observe(self: RSSM, embed, prev_action, is_first, stoch, deter):
+def observe(self: RSSM, stoch, deter, prev_action, embed, is_first):
     r"""``RSSM.observe``, fast form: the same loop with the weight gradient of every layer of the
     filtering step summed over the T steps in one matmul (skipped under torch.compile)."""
     with loop_weight_grads(*loop_layers(self), enabled=not compiled(self)):
-        return _plain_observe(self, embed, prev_action, is_first, stoch, deter)
+        return _plain_observe(self, stoch, deter, prev_action, embed, is_first)

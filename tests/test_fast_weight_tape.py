@@ -133,7 +133,7 @@ def test_observe_batched_weight_gradients_equal_per_step_autograd():
             p.grad = None
         torch.manual_seed(3)  # the same Gumbel noise in both runs
         with fast.enabled(fast_forms):
-            out = rssm.observe(embed, prev_action, is_first, stoch0, deter0)
+            out = rssm.observe(stoch0, deter0, prev_action, embed, is_first)
         sum((coef[name] * out[name]).sum() for name in coef).backward()
         return out, [p.grad.clone() for p in params]
 
@@ -170,7 +170,7 @@ def test_observe_leaves_the_layers_alone_when_the_step_is_replaced():
     seen = []
     rssm.gru_out.register_forward_pre_hook(lambda module, args: seen.append(is_taped(module)))
     stoch, deter = rssm.initial(2)
-    args = (torch.randn(2, 3, 10), torch.randn(2, 3, 3), torch.zeros(2, 3, dtype=torch.bool), stoch, deter)
+    args = (stoch, deter, torch.randn(2, 3, 3), torch.randn(2, 3, 10), torch.zeros(2, 3, dtype=torch.bool))
     with fast.enabled(True):
         rssm.observe(*args)
         rssm.core = RSSM.core.__get__(rssm)  # what Agent.compile_steps does, minus the compiling

@@ -167,7 +167,7 @@ def test_observe_shapes_onehot_stoch_and_prior_of_every_posterior_h():
     is_first[:, 0] = True
     stoch, deter = rssm.initial(batch)
     assert torch.equal(stoch, torch.zeros(batch, 4, 5)) and torch.equal(deter, torch.zeros(batch, 16))
-    out = rssm.observe(embed, prev_action, is_first, stoch, deter)
+    out = rssm.observe(stoch, deter, prev_action, embed, is_first)
     assert out["stoch"].shape == (batch, time, 4, 5)
     assert out["deter"].shape == (batch, time, 16)
     assert out["post_logits"].shape == out["prior_logits"].shape == (batch, time, 4, 5)
@@ -209,7 +209,7 @@ def test_observe_resets_only_the_rows_with_is_first():
         stoch0 = torch.zeros(2, 4, 5)
         torch.manual_seed(5)
         with torch.no_grad():
-            return rssm.observe(embed, prev_action, is_first, stoch0, deter0)
+            return rssm.observe(stoch0, deter0, prev_action, embed, is_first)
 
     out_a, out_b = run(torch.randn(2, 16)), run(torch.randn(2, 16))
     torch.testing.assert_close(out_a["deter"][0], out_b["deter"][0])  # row 0 starts an episode
@@ -234,7 +234,7 @@ def test_straight_through_gradient_reaches_the_posterior_net_through_stoch():
     rssm = small_rssm(10)
     embed = torch.randn(2, 2, 10)
     stoch, deter = rssm.initial(2)
-    out = rssm.observe(embed, torch.zeros(2, 2, 3), torch.zeros(2, 2, dtype=torch.bool), stoch, deter)
+    out = rssm.observe(stoch, deter, torch.zeros(2, 2, 3), embed, torch.zeros(2, 2, dtype=torch.bool))
     # only the last stoch (not the KL logits): its gradient must pass the hard sample
     (out["stoch"][:, -1] * torch.randn(2, 4, 5)).sum().backward()
     assert rssm.posterior_net.net[-1].weight.grad.abs().sum() > 0

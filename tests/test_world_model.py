@@ -64,7 +64,7 @@ def test_losses_equal_hand_formulas():
     # the same RSSM pass by hand, same Gumbel noise
     torch.manual_seed(7)
     embed = model.encoder(batch)
-    out = model.rssm.observe(embed, batch["prev_action"], batch["is_first"], *context(model))
+    out = model.rssm.observe(*context(model), batch["prev_action"], embed, batch["is_first"])
     feat = model.rssm.feature(out["stoch"], out["deter"])
     torch.testing.assert_close(feat, post["feat"])
     dyn, rep = kl_loss(out["post_logits"], out["prior_logits"], 1.0)

@@ -51,7 +51,7 @@ def replay_projections(agent, replay, batches: int, batch_size: int, length: int
     r"""y = P f and e on ``batches`` replay batches, as the agent's update computes them (paper §2–3).
 
         sample B slices of T + 1 steps;  (z_0, h_0) the stored latent of position 0
-        e_t = f_o(o_t);  (z_t, h_t) = RSSM.observe(e, a_{t−1}, is_first, z_0, h_0);  f_t = [z_t, h_t]
+        e_t = f_o(o_t);  (z_t, h_t) = RSSM.observe(z_0, h_0, a_{t−1}, e, is_first);  f_t = [z_t, h_t]
         y_t = P f_t
 
     Args:
@@ -68,7 +68,7 @@ def replay_projections(agent, replay, batches: int, batch_size: int, length: int
         sample = {name: value.to(device) for name, value in replay.sample(batch_size, length).items()}
         batch, stoch0, deter0 = agent.split_sample(sample)  # (B, T, ...), (B, S, K), (B, D)
         embed = world_model.encoder(batch)  # (B, T, E)
-        post = world_model.rssm.observe(embed, batch["prev_action"], batch["is_first"], stoch0, deter0)
+        post = world_model.rssm.observe(stoch0, deter0, batch["prev_action"], embed, batch["is_first"])
         feat = world_model.rssm.feature(post["stoch"], post["deter"])  # (B, T, F)
         projections.append(world_model.projector(feat).reshape(-1, embed.shape[-1]).float().cpu())
         embeds.append(embed.reshape(-1, embed.shape[-1]).float().cpu())
