@@ -200,12 +200,3 @@ class Projector(nn.Module):
 def count_parameters(module: nn.Module) -> int:
     """Number of trainable parameters of ``module``."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
-
-
-def __getattr__(name: str):
-    # The decoder baseline lives in baselines/decoder.py; ``from networks import ConvDecoder``
-    # still finds it there.
-    if name == "ConvDecoder":
-        from baselines.decoder import ConvDecoder
-        return ConvDecoder
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

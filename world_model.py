@@ -22,9 +22,10 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from distributions import TwoHot, symexp_bins, symlog
+from baselines.decoder import ConvDecoder
 from baselines.dreamerpro import DreamerProHead
 from baselines.infonce import infonce_loss
-from networks import ConvDecoder, ConvEncoder, MLP, MLPEncoder, Projector
+from networks import ConvEncoder, MLP, MLPEncoder, Projector
 from r2_loss import effective_rank, redundancy_reduction_loss
 from rssm import RSSM, kl_loss
 

@@ -87,8 +87,3 @@ def test_conv_decoder_parameters_are_the_checkpointed_names_and_shapes():
         "norms.0.weight": (16,), "norms.1.weight": (12,), "norms.2.weight": (8,),
     }
     assert {name: tuple(value.shape) for name, value in decoder.state_dict().items()} == expected
-
-
-def test_conv_decoder_is_importable_from_networks():
-    import networks
-    assert networks.ConvDecoder is ConvDecoder

@@ -1,4 +1,4 @@
-"""Runs that survive (issue 5), at the debug size on synthetic_dot with one in-process env:
+"""Runs that survive (docs/runs.md), at the debug size on synthetic_dot with one in-process env:
 
 - kill -9 at random moments (one of them while a checkpoint file is being renamed into place),
   SIGTERM and SIGINT, then a rerun completes with continuous counters and readable files;

@@ -119,10 +119,15 @@ def bench_updates(cfg, args, device) -> dict:
         agents = {run: make_agent(cfg, run[0], amp == "bf16", device, args.compile) for run in runs}
         replays = {run: fake_replay(agents[run], cfg, args.batch_length, device) for run in runs}
         times, cpu_times = {run: [] for run in runs}, {run: [] for run in runs}
+        peaks = {run: 0 for run in runs}  # CUDA: the most memory allocated during one of its updates
         for round_index in range(args.warmup + args.reps):  # alternate agents and forms every round
             for (rep, form), agent in agents.items():
+                if device.type == "cuda":
+                    torch.cuda.reset_peak_memory_stats(device)
                 with fast.enabled(form == "fast"):
                     seconds, cpu_seconds = timed_update(agent, replays[rep, form], args.batch_size, args.batch_length)
+                if device.type == "cuda":
+                    peaks[rep, form] = max(peaks[rep, form], torch.cuda.max_memory_allocated(device))
                 if round_index >= args.warmup:
                     times[rep, form].append(seconds)
                     cpu_times[rep, form].append(cpu_seconds)
@@ -137,6 +142,9 @@ def bench_updates(cfg, args, device) -> dict:
                 "achieved_gflops": flops["total"] / median,
                 "params": agent.parameter_counts()["total"],
             }
+            if device.type == "cuda":  # all agents and fake replays of this precision are resident
+                results[f"{rep}/{amp}/{form}" + ("+compile" if args.compile else "")]["peak_memory_gib"] = \
+                    peaks[rep, form] / 2**30
         del agents, replays
     return results
 
