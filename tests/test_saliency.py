@@ -218,6 +218,47 @@ def test_scores_for_every_rep_loss(rep_loss):
     assert torch.isfinite(actor).all() and torch.isfinite(critic).all() and (actor >= 0).all()
 
 
+class FlippedImageEnv:
+    """Three steps of random images handed out as MuJoCo hands them: rows flipped (negative strides)."""
+
+    def __init__(self):
+        self.generator = np.random.default_rng(0)
+        self.count = 0
+        self.actions = []
+
+    def observation(self):
+        image = self.generator.integers(0, 256, (16, 16, 3), dtype=np.uint8)[::-1]
+        return {"image": image, "reward": np.float32(self.count), "is_first": self.count == 0,
+                "is_last": self.count == 3, "is_terminal": False}
+
+    def reset(self):
+        self.count = 0
+        return self.observation()
+
+    def step(self, action):
+        self.actions.append(np.array(action))
+        self.count += 1
+        return self.observation()
+
+
+def test_greedy_episode_keeps_each_observation_with_the_state_before_it():
+    agent = tiny_agent(seed=9)
+    env = FlippedImageEnv()
+    torch.manual_seed(0)
+    steps, total = saliency.greedy_episode(agent, env, torch.device("cpu"))
+    assert len(steps) == 4 and total == 1 + 2 + 3 and len(env.actions) == 3
+    assert [bool(step["is_first"]) for step in steps] == [True, False, False, False]
+    assert all(not step["state"][0].any() and not step["state"][1].any() for step in steps[:1])  # zero start
+    torch.manual_seed(0)  # replay the same acting by hand: each kept state is what act() returned before
+    state = agent.initial_state(1)
+    for index, step in enumerate(steps):
+        for kept, expected in zip(step["state"], state):
+            torch.testing.assert_close(kept, expected)
+        action, state = agent.act({"image": step["image"][None], "is_first": step["is_first"]}, state, explore=False)
+        if index < 3:
+            np.testing.assert_allclose(env.actions[index], action[0].numpy())
+
+
 def test_kept_frames_and_upsampling_put_each_score_on_its_centre():
     assert saliency.kept_frames(100, 4) == [12, 37, 62, 87]
     assert saliency.kept_frames(3, 5) == [0, 1, 2]

@@ -231,11 +231,14 @@ def greedy_episode(agent, env, device: torch.device):
             prev_action (1, A)) before the observation, is_first (1,) bool;
         the episode's return.
     """
-    obs = env.reset()
+    try:
+        obs = env.reset()  # the first render: a missing OpenGL backend fails here, in one line
+    except (RuntimeError, OSError, ImportError) as exc:
+        raise ToolError(f"the env does not render: {(str(exc).strip().splitlines() or [type(exc).__name__])[0]}") from None
     state = agent.initial_state(1, device)
     steps, total = [], 0.0
     while True:
-        image = torch.as_tensor(obs["image"]).to(device)
+        image = torch.as_tensor(np.ascontiguousarray(obs["image"])).to(device)  # MuJoCo's rows come flipped
         is_first = torch.as_tensor([bool(obs["is_first"])], device=device)
         steps.append({"image": image, "state": state, "is_first": is_first})
         action, state = agent.act({"image": image[None], "is_first": is_first}, state, explore=False)
