@@ -129,6 +129,8 @@ def perturb(image: torch.Tensor, blurred: torch.Tensor, masks: torch.Tensor) -> 
     Returns:
         (P, H, W, C) float32 images on the 0 … 255 scale (not rounded: the encoder takes floats).
     """
+    assert image.shape == blurred.shape and masks.shape[1:] == image.shape[:2], \
+        f"image {tuple(image.shape)}, blurred {tuple(blurred.shape)}, masks {tuple(masks.shape)}"
     masks = masks.unsqueeze(-1).to(blurred.dtype)  # (P, H, W, 1)
     return (image.to(blurred.dtype) * (1.0 - masks) + blurred * masks).float()
 
@@ -162,6 +164,7 @@ def posterior_features(agent, images: torch.Tensor, state, is_first: torch.Tenso
     """
     world_model = agent.world_model
     rssm = world_model.rssm
+    assert images.ndim == 4 and images.shape[-1] == 3, f"expected (P, H, W, 3) images, got {tuple(images.shape)}"
     count = images.shape[0]
     stoch, deter, prev_action = state
     embed = world_model.encoder({"image": images})  # (P, E)
@@ -204,8 +207,10 @@ def saliency_scores(agent, image: torch.Tensor, state, is_first: torch.Tensor, m
         uniforms: (G, S, K) shared noise, or None for the posterior's mode.
         chunk: perturbed images per batch.
     Returns:
-        actor (P,), critic (P,) float64 scores on the device's CPU copy.
+        actor (P,), critic (P,) float64 scores, on the CPU.
     """
+    assert image.ndim == 3 and masks.shape[1:] == image.shape[:2], \
+        f"image {tuple(image.shape)} and masks {tuple(masks.shape)} do not fit"
     device = next(agent.parameters()).device
     image = image.to(device)
     blurred = gaussian_blur(image, sigma)  # (H, W, 3)
