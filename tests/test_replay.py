@@ -89,6 +89,12 @@ def test_ring_wraparound_keeps_newest_steps_and_never_crosses_the_write_head():
     assert set(step[:, 0].long().tolist()) == set(range(17, 27 - 4))
 
 
+def same(a, b) -> bool:
+    """Equality that holds for unfilled slots too: they hold whatever the memory held, and a NaN
+    there is not torch.equal to itself."""
+    return torch.equal(a, b) if not a.is_floating_point() else torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0))
+
+
 def test_write_latents_writes_exactly_positions_1_to_T():
     replay = filled(15)
     before = {name: store.clone() for name, store in replay.data.items()}
@@ -109,16 +115,16 @@ def test_write_latents_writes_exactly_positions_1_to_T():
                 assert any(torch.equal(replay.data["stoch"][t, e], stoch[b, k]) and
                            torch.equal(replay.data["deter"][t, e], deter[b, k]) for b, k in options)
             else:
-                assert torch.equal(replay.data["stoch"][t, e], before["stoch"][t, e])
-                assert torch.equal(replay.data["deter"][t, e], before["deter"][t, e])
+                assert same(replay.data["stoch"][t, e], before["stoch"][t, e])
+                assert same(replay.data["deter"][t, e], before["deter"][t, e])
     for name in before:
         if name not in ("stoch", "deter"):
-            assert torch.equal(replay.data[name], before[name]), name
+            assert same(replay.data[name], before[name]), name
     # position 0 of each slice is the context and is not written (unless another slice covers it)
     b = 0
     t0, e0 = int(sample["time_index"][b, 0]), int(sample["env_index"][b])
     if (t0, e0) not in writers:
-        assert torch.equal(replay.data["deter"][t0, e0], before["deter"][t0, e0])
+        assert same(replay.data["deter"][t0, e0], before["deter"][t0, e0])
 
 
 def test_bytes_per_step():
@@ -136,23 +142,39 @@ def test_capacity_checks():
         replay.sample(2, 3)
 
 
-def resident_bytes() -> int:
+LAZY_CHECK = r"""
+import sys, torch
+sys.path.insert(0, {root!r})
+from replay import Replay
+def resident():
     with open("/proc/self/statm") as handle:
         return int(handle.read().split()[1]) * 4096
+debug = {spec!r}
+debug = {{name: (shape, getattr(torch, dtype)) for name, (shape, dtype) in debug.items()}}
+before = resident()
+replay = Replay(500_000, 16, debug)
+built = resident() - before
+step = {{name: torch.ones((16, *shape), dtype=dtype) for name, (shape, dtype) in debug.items()}}
+for _ in range(2000):
+    replay.add(step)
+print(built, resident() - before, Replay.bytes_per_step(debug))
+"""
 
 
 @pytest.mark.skipif(not __import__("os").path.exists("/proc/self/statm"), reason="needs Linux /proc")
 def test_storage_fills_lazily_resident_memory_grows_as_the_ring_fills():
     """A debug-size replay of the default 500k capacity (~6.3 GB when full) takes almost no
-    resident memory when built: no page is touched before a step is stored in it."""
-    debug = spec(stoch=(8, 4), deter=64, action=6, image=(64, 64, 3))
-    before = resident_bytes()
-    replay = Replay(500_000, 16, debug)
-    grown = resident_bytes() - before
-    assert Replay.bytes_per_step(debug) * 500_000 > 6e9
-    assert grown < 0.5 * 2**30, f"building the replay took {grown / 2**30:.2f} GiB resident"
-    step = {name: torch.ones((16, *shape), dtype=dtype) for name, (shape, dtype) in debug.items()}
-    for _ in range(2000):
-        replay.add(step)
-    assert resident_bytes() - before > 2000 * 16 * 12288 * 0.9  # stored steps do take memory
-    del replay
+    resident memory when built: no page is touched before a step is stored in it (in a fresh
+    process, whose allocator has no freed pages to hand out)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    debug = {name: (shape, str(dtype).replace("torch.", ""))
+             for name, (shape, dtype) in spec(stoch=(8, 4), deter=64, action=6, image=(64, 64, 3)).items()}
+    script = LAZY_CHECK.format(root=str(Path(__file__).resolve().parents[1]), spec=debug)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    built, filled_2000, per_step = (int(x) for x in done.stdout.split())
+    assert per_step * 500_000 > 6e9
+    assert built < 0.5 * 2**30, f"building the replay took {built / 2**30:.2f} GiB resident"
+    assert filled_2000 > 2000 * 16 * 12288 * 0.9  # stored steps do take memory

@@ -363,7 +363,9 @@ def test_injected_nan_is_skipped_logged_kept_out_of_the_replay_and_stops_the_run
 
     monkeypatch.setattr(Replay, "sample", sample)
     monkeypatch.setattr(Replay, "write_latents", write_latents)
-    code = train.cli([*TINY, "--steps", "600", "--eval-every", "100", "--max-skips", "3", "--logdir", str(tmp_path)])
+    # Updates from frame 22 on, one per 8 frames: good ones at 22, 30, 38, the evaluation and
+    # checkpoint at 40, then skips at 46, 54, 62 (the run stops before the next evaluation).
+    code = train.cli([*TINY, "--steps", "600", "--eval-every", "40", "--max-skips", "3", "--logdir", str(tmp_path)])
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
     assert code == 3 and len(errors) == 1 and "3 consecutive updates" in errors[0], errors
     assert written == [True, True, True]  # the skipped updates wrote nothing back
@@ -372,5 +374,5 @@ def test_injected_nan_is_skipped_logged_kept_out_of_the_replay_and_stops_the_run
     skips = [r for r in records(tmp_path) if "opt/skips_in_a_row" in r]
     assert [r["opt/skips_in_a_row"] for r in skips] == [1, 2, 3] and skips[-1]["opt/skipped"] == 3
     saved = checkpoint.load(tmp_path / "checkpoint.pt")  # the last good one, before the skips
-    assert saved["counters"]["step"] == 100 and int(saved["agent"]["skipped"]) == 0
+    assert saved["counters"]["step"] == 40 and int(saved["agent"]["skipped"]) == 0
     assert all(bool(torch.isfinite(value.float()).all()) for value in saved["agent"].values())
