@@ -154,15 +154,10 @@ def test_end_to_end_learning_beats_random_policy(tmp_path):
     (~750 updates). The assertion asks for a clear margin over the random policy.
     """
     random_return = random_policy_return()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the debug model gains nothing from a second thread; on a busy machine it stalls
     cfg = small_config(tmp_path, steps=7000, envs=1, batch_size=16, batch_length=16, train_ratio=64,
                        eval_every=7000, eval_episodes=10, lr=3e-4, warmup=50, image_size=32,
                        log_every=1000, replay_capacity=7000)
-    try:
-        result = train.main(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    result = train.main(cfg)
     print(f"random {random_return:.1f}, learned {result['eval/return']:.1f}")
     assert result["eval/return"] > random_return + 20, (random_return, result)
 
