@@ -14,7 +14,6 @@ are never called).
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 from pathlib import Path
@@ -25,7 +24,7 @@ if REPO_ROOT not in sys.path:
 
 import torch  # noqa: E402
 
-from tools._common import ToolError, warn  # noqa: E402
+from tools._common import ToolError, read_config as read_run_config, warn  # noqa: E402
 
 CONFIG, CHECKPOINT, REPLAY = "config.json", "checkpoint.pt", "replay"
 
@@ -81,12 +80,7 @@ def read_config(path: Path, device: str = "cpu"):
     warning; fields the file lacks take today's defaults.
     """
     import train
-    try:
-        config = json.loads((path / CONFIG).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ToolError(f"{path / CONFIG}: not readable as JSON ({exc})") from None
-    if not isinstance(config, dict) or not isinstance(config.get("task"), str):
-        raise ToolError(f"{path / CONFIG}: not a run config (no \"task\")")
+    config = read_run_config(path)  # the JSON, checked as the other tools check it
     names = {item.name for item in dataclasses.fields(train.Config)}
     unknown = sorted(set(config) - names)
     if unknown:
