@@ -250,6 +250,13 @@ class DMCEnv:
             return image
         return self._camera_view.render()
 
+    def render(self, size: int = 256) -> np.ndarray:
+        """The current state seen by the agent's camera at ``size`` × ``size`` (for videos)."""
+        try:
+            return self.physics.render(size, size, camera_id=self._camera)
+        except Exception as exc:
+            raise rendering.render_error(exc) from exc
+
     def _observation(self, time_step, reward: float, is_first: bool) -> dict:
         """Assemble the observation dict from a dm_env TimeStep."""
         out = {}

@@ -126,6 +126,7 @@ class Config:
     keep_freed_memory: bool = field(True, "CPU: glibc keeps freed buffers for the next update (~1.3x faster updates here)")
     fast_render: bool = field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     video_every: int = field(10, "write a video of one eval episode every N evaluations (0: never)")
+    video_size: int = field(256, "pixels of the larger render beside the agent's view in the videos")
     dry_run: bool = field(False, "build everything, render one observation, run one update, exit")
     max_skips: int = field(10, "stop after this many consecutive updates with a non-finite loss or gradient")
 
@@ -170,7 +171,7 @@ def train(cfg: Config) -> dict:
             # Evaluate the greedy policy at frame 0, every eval_every frames and at the end; checkpoint.
             if run.evaluation_due():
                 run.evaluated(evaluate(agent, run.eval_envs, cfg.eval_episodes, run.device, run.stop,
-                                       video=run.video_due()))
+                                       video=cfg.video_size if run.video_due() else 0))
                 if p.step >= cfg.steps:
                     break
             run.stop_if_signalled()  # SIGINT/SIGTERM: checkpoint here, then exit
@@ -210,14 +211,16 @@ def updates_due(progress, frames_per_update: float, pretrain: int = 0) -> int:
     return count
 
 
-def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: bool = False) -> dict | None:
+def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: int = 0) -> dict | None:
     r"""Mean return (and Meta-World success rate) of the greedy policy over ``episodes`` (paper §4).
 
     Runs rounds of one episode per env; after its first is_last an env's later data is ignored.
-    With ``video`` the first episode of env 0 is returned as ``frames`` (T, H, W, 3) uint8 too.
+    With ``video`` > 0 the first episode of env 0 is returned too: ``frames`` (T, H, W, 3), the
+    agent's observations (pixel runs), and ``renders`` (T, video, video, 3), the same states drawn
+    larger by ``env.render(video)`` (uint8).
     Returns None as soon as ``stop.signal`` is set (the run is being stopped).
     """
-    returns, lengths, successes, frames = [], [], [], []
+    returns, lengths, successes, frames, renders = [], [], [], [], []
     while len(returns) < episodes:
         obs = env.reset()
         state = agent.initial_state(env.num_envs, device)
@@ -228,8 +231,9 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
         while not done.all():
             if stop is not None and stop.signal is not None:
                 return None
-            if video and not returns and not done[0] and "image" in obs:
-                frames.append(obs["image"][0])
+            if video and not returns and not done[0]:
+                frames += [obs["image"][0]] if "image" in obs else []
+                renders.append(env.render(video)[0])
             action, state = agent.act({k: torch.as_tensor(v, device=device) for k, v in obs.items()}, state,
                                       explore=False)
             obs = env.step(action.cpu().numpy())
@@ -246,8 +250,8 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
     result = {"eval/return": float(np.mean(returns)), "eval/length": float(np.mean(lengths))}
     if "success" in obs:
         result["eval/success"] = float(np.mean(successes))
-    if frames:
-        result["frames"] = np.stack(frames)
+    if renders:
+        result["frames"], result["renders"] = (np.stack(frames) if frames else None), np.stack(renders)
     return result
 
 
@@ -257,8 +261,8 @@ def check_config(cfg: Config) -> None:
     check_positive(cfg, ("steps", "envs", "train_ratio", "batch_size", "batch_length", "action_repeat", "image_size",
                          "eval_every", "eval_episodes", "log_every", "replay_capacity", "horizon", "warmup",
                          "max_skips", "discount_horizon", "slow_critic_every", "bins", *MODEL_FIELDS))
-    if cfg.pretrain < 0 or cfg.video_every < 0:
-        raise ConfigError("--pretrain and --video-every must be 0 or more")
+    if cfg.pretrain < 0 or cfg.video_every < 0 or cfg.video_size < 16:
+        raise ConfigError("--pretrain and --video-every must be 0 or more, --video-size 16 or more")
     if cfg.batch_size * cfg.batch_length < 2:
         raise ConfigError("--batch-size × --batch-length must be at least 2: the R2 correlation needs samples")
     if cfg.image_size % 16:

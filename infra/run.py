@@ -240,8 +240,9 @@ class Run:
         if result is None:
             return
         p = self.progress
-        frames = result.pop("frames", None)
-        if frames is not None:
+        frames, renders = result.pop("frames", None), result.pop("renders", None)
+        if renders is not None:
+            frames = side_by_side(frames, renders)
             path = write_video(self.logdir / "videos" / f"{p.step:08d}", frames)
             self.logger.video("eval/video", frames, p.step)
             print(f"\nwrote {path}", file=sys.stderr)
@@ -361,11 +362,25 @@ def dry_run(cfg, build_agent) -> dict:
     return {"update_seconds": times[-1], **metrics}
 
 
-def write_video(stem: Path, frames: np.ndarray, scale: int = 4, fps: int = 25) -> Path:
-    r"""Write (T, H, W, 3) uint8 frames, each pixel repeated ``scale`` × ``scale`` times, as
-    ``stem``.mp4 (imageio with its ffmpeg) or, where ffmpeg is missing, ``stem``.gif."""
+def side_by_side(views: np.ndarray | None, renders: np.ndarray, gap: int = 4) -> np.ndarray:
+    r"""Video frames: the agent's (T, h, w, 3) views, each pixel repeated to the renders' height,
+    left of the (T, H, W, 3) renders of the same states, with a ``gap``-pixel white bar between.
+    Without views (a state-observation run) the renders alone."""
+    if views is None:
+        return renders
+    scale = max(1, renders.shape[1] // views.shape[1])
+    views = views.repeat(scale, 1).repeat(scale, 2)
+    height = max(views.shape[1], renders.shape[1])
+    pad = lambda x: np.pad(x, ((0, 0), (0, height - x.shape[1]), (0, 0), (0, 0)))  # noqa: E731
+    bar = np.full((len(renders), height, gap, 3), 255, np.uint8)
+    return np.concatenate([pad(views), bar, pad(renders)], axis=2)
+
+
+def write_video(stem: Path, frames: np.ndarray, fps: int = 25) -> Path:
+    r"""Write (T, H, W, 3) uint8 frames as ``stem``.mp4 (imageio with its ffmpeg) or, where ffmpeg
+    is missing, ``stem``.gif."""
     import imageio.v2 as imageio
-    frames = np.asarray(frames).repeat(scale, 1).repeat(scale, 2)
+    frames = np.asarray(frames)
     stem.parent.mkdir(parents=True, exist_ok=True)
     try:
         path = stem.with_suffix(".mp4")

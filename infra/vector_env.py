@@ -60,6 +60,10 @@ def _make_gym_env(task: str, seed: int, make_env_kwargs: dict):
             truncated = bool(obs["is_last"]) and not terminated
             return obs, float(obs["reward"]), terminated, truncated, {}
 
+        def view(self, size: int):
+            """A ``size`` × ``size`` render of the wrapped env's current state (for videos)."""
+            return self.env.render(size)
+
         def close(self):
             """Close the wrapped env."""
             self.env.close()
@@ -132,6 +136,10 @@ class VectorEnv:
                              f"got {actions.shape}")
         obs, *_ = self._vec.step(actions)
         return self._stack(obs)
+
+    def render(self, size: int = 256) -> np.ndarray:
+        """Every env's current state drawn at ``size`` × ``size``: (N, size, size, 3) uint8."""
+        return np.stack(self._vec.call("view", size))
 
     def close(self) -> None:
         """Close all envs and their worker processes."""

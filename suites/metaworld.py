@@ -118,6 +118,20 @@ class MetaWorldEnv:
             image = self._env.render()
         return np.ascontiguousarray(image[::-1])
 
+    def render(self, size: int = 256) -> np.ndarray:
+        """The current state seen by corner2 at ``size`` × ``size``, upright (for videos)."""
+        import mujoco
+        if getattr(self, "_views", None) is None:
+            self._views = {}
+        if size not in self._views:
+            try:
+                self._views[size] = mujoco.Renderer(self._env.model, size, size)
+            except Exception as exc:
+                raise rendering.render_error(exc) from exc
+        view = self._views[size]
+        view.update_scene(self._env.data, camera="corner2")
+        return np.ascontiguousarray(view.render()[::-1])
+
     def _observation(self, state, reward: float, is_first: bool, is_last: bool,
                      is_terminal: bool, success: bool) -> dict:
         """Assemble the observation dict."""
@@ -157,4 +171,6 @@ class MetaWorldEnv:
         """Release the MuJoCo renderer and its GL context (safe to call twice)."""
         if not self._closed:
             self._closed = True
+            for view in (getattr(self, "_views", None) or {}).values():
+                view.close()
             self._env.close()

@@ -48,34 +48,31 @@ class SyntheticDot:
         self._position = np.zeros(2)
         self._steps = 0
         self._done = True
-        # Pixel-centre coordinates in the [-1, 1] frame (x right, y up), precomputed once.
-        cols = (np.arange(self._width) + 0.5) / self._width * 2 - 1
-        rows = 1 - (np.arange(self._height) + 0.5) / self._height * 2
-        self._grid_x = cols[None, :].astype(np.float32)  # (1, W)
-        self._grid_y = rows[:, None].astype(np.float32)  # (H, 1)
         self._radius = 0.125  # disc radius in [-1, 1] units: 4 px at 64×64, scales with size
-        background = np.zeros((self._height, self._width, 3), np.uint8)
-        target = self._grid_x ** 2 + self._grid_y ** 2 <= self._radius ** 2
-        background[target] = (0, 255, 0)
-        self._background = background
         if obs == "pixels":
             self.obs_space = {"image": ((self._height, self._width, 3), np.dtype(np.uint8))}
         else:
             self.obs_space = {"state": ((2,), np.dtype(np.float32))}
 
-    def _render(self) -> np.ndarray:
-        """Draw the agent disc over the precomputed background; returns (H, W, 3) uint8."""
-        image = self._background.copy()
+    def render(self, size: int | None = None) -> np.ndarray:
+        """Draw the scene at ``size`` × ``size`` (default: the observation's H × W); (H, W, 3) uint8.
+
+        Black background, the green target disc at the centre, the red agent disc on top.
+        """
+        height, width = (self._height, self._width) if size is None else (size, size)
+        x = (np.arange(width) + 0.5) / width * 2 - 1  # pixel centres in [-1, 1], x right
+        y = 1 - (np.arange(height) + 0.5) / height * 2  # y up
+        image = np.zeros((height, width, 3), np.uint8)
+        image[x[None, :] ** 2 + y[:, None] ** 2 <= self._radius ** 2] = (0, 255, 0)
         px, py = self._position
-        agent = (self._grid_x - px) ** 2 + (self._grid_y - py) ** 2 <= self._radius ** 2
-        image[agent] = (255, 0, 0)
+        image[(x[None, :] - px) ** 2 + (y[:, None] - py) ** 2 <= self._radius ** 2] = (255, 0, 0)
         return image
 
     def _observation(self, reward: float, is_first: bool, is_last: bool) -> dict:
         """Assemble the observation dict."""
         out = {}
         if self._obs == "pixels":
-            out["image"] = self._render()
+            out["image"] = self.render()
         else:
             out["state"] = self._position.astype(np.float32)
         out.update(reward=np.float32(reward), is_first=is_first, is_last=is_last,

@@ -317,3 +317,45 @@ def test_subtle_sizes_change_the_success_tolerance():
 def test_every_paper_task_constructs_resets_and_steps(task):
     """Each of the 75 paper tasks builds, resets and steps with random actions."""
     run_random(task, steps=3)
+
+
+# ----------------------------------------------------------------------------- larger renders (videos)
+def area_downsample(image, factor):
+    height, width = image.shape[0] // factor, image.shape[1] // factor
+    return image.reshape(height, factor, width, factor, 3).astype(np.float64).mean((1, 3))
+
+
+@pytest.mark.parametrize("task, size", [("walker_walk", 256), ("quadruped_walk", 128), ("reacher_subtle", 256),
+                                        ("mw_reach", 256), ("synthetic_dot", 256)])
+def test_render_draws_the_observed_state_larger(task, size):
+    """``render(size)`` shows the state of the last observation from the agent's camera: averaged
+    back down to 64 × 64 it is within a few grey levels of the observation, closer than the same
+    render flipped upside down or a render of a later state."""
+    env = envs.make_env(task, 0)
+    rng = np.random.default_rng(0)
+    obs = env.reset()
+    for _ in range(5):
+        obs = env.step(rng.uniform(-1, 1, env.action_dim))
+    big = env.render(size)
+    assert big.shape == (size, size, 3) and big.dtype == np.uint8
+    small = obs["image"].astype(np.float64)
+    error = np.abs(area_downsample(big, size // 64) - small).mean()
+    flipped = np.abs(area_downsample(big[::-1], size // 64) - small).mean()
+    for _ in range(20):
+        env.step(rng.uniform(-1, 1, env.action_dim))
+    later = np.abs(area_downsample(env.render(size), size // 64) - small).mean()
+    assert error < 3.0 and error < flipped / 3 and error < later / 2, (error, flipped, later)
+    env.close()
+
+
+def test_vector_env_renders_every_env():
+    """``VectorEnv.render`` gathers each worker's render: env i's equals a single env seeded seed + i."""
+    vec = envs.VectorEnv("synthetic_dot", 5, 2)
+    vec.reset()
+    views = vec.render(96)
+    vec.close()
+    assert views.shape == (2, 96, 96, 3)
+    for index in range(2):
+        single = envs.make_env("synthetic_dot", 5 + index)
+        single.reset()
+        assert np.array_equal(views[index], single.render(96))

@@ -39,7 +39,7 @@ def test_quick_check_runs_every_step_on_the_cpu(tmp_path):
                           capture_output=True, text=True, timeout=1800)
     report = json.loads((tmp_path / "report.json").read_text())
     assert done.returncode == 0, (tmp_path / "summary.txt").read_text()
-    assert report["ok"] and report["steps"]["resume"]["resumed"]
+    assert report["ok"] and report["steps"]["resume"]["resumed"] and report["steps"]["replay_parity"]["exit_code"] == 0
     assert report["train"]["checkpoint"] and report["train"]["updates"] > 0 and report["train"]["videos"]
     assert {"r2/fp32/fast", "dreamer/fp32/fast"} <= set(report["bench_eager"]["updates"])
     assert report["compile"]["first_update_s"] > 0 and report["projection"]["total_h"] > 0

@@ -178,3 +178,46 @@ def test_storage_fills_lazily_resident_memory_grows_as_the_ring_fills():
     assert per_step * 500_000 > 6e9
     assert built < 0.5 * 2**30, f"building the replay took {built / 2**30:.2f} GiB resident"
     assert filled_2000 > 2000 * 16 * 12288 * 0.9  # stored steps do take memory
+
+
+# ------------------------------------------------------------------ replay on the device or in host memory
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
+                                                                 reason="the CUDA case needs a GPU (tools/gpu_check.sh runs it)"))]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_replay_on_device_and_in_host_memory_give_the_same_batches(tmp_path, device):
+    """``--replay-on-device`` samples on the training device; ``--no-replay-on-device`` samples in host
+    memory and copies the batch over (``infra.run.to_device``), and the update's posteriors are written
+    back across devices. Both must give the same batches, bit for bit, through wrap-around and write-back."""
+    from infra.replay_files import PersistentReplay
+    from infra.run import to_device
+
+    device = torch.device(device)
+    length, batch, steps = 30, 5, 8
+    on_device = PersistentReplay(length * ENVS, ENVS, spec(), device=device, seed=3, directory=tmp_path / "a")
+    in_host = PersistentReplay(length * ENVS, ENVS, spec(), device="cpu", seed=3, directory=tmp_path / "b")
+    rng = torch.Generator().manual_seed(0)
+    for t in range(70):  # more than the ring holds: the oldest steps are overwritten
+        step = {name: (torch.randint(0, 256, (ENVS, *shape), generator=rng, dtype=torch.uint8) if dtype == torch.uint8
+                       else torch.rand((ENVS, *shape), generator=rng) < 0.1 if dtype == torch.bool
+                       else torch.randn((ENVS, *shape), generator=rng))
+                for name, (shape, dtype) in spec().items()}
+        on_device.add(step)
+        in_host.add({name: value.numpy() for name, value in step.items()})  # the envs hand over numpy arrays
+        if t < steps + 1 or t % 4:
+            continue
+        a = on_device.sample(batch, steps)
+        b = to_device(in_host.sample(batch, steps), device)
+        assert a.keys() == b.keys()
+        for name in a:
+            assert a[name].device == b[name].device and a[name].dtype == b[name].dtype, name
+            assert torch.equal(a[name], b[name]), name
+        # The update's detached posteriors (on the training device) go back into both stores.
+        stoch = torch.randn((batch, steps, 3, 4), generator=rng).to(device)
+        deter = torch.randn((batch, steps, 5), generator=rng).to(device)
+        on_device.write_latents(a, stoch, deter)
+        in_host.write_latents(b, stoch, deter)
+        filled = on_device.size  # the slots written so far (the rest is uninitialised storage)
+        for name in ("stoch", "deter"):
+            assert torch.equal(on_device.data[name][:filled].cpu(), in_host.data[name][:filled]), name

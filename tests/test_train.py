@@ -128,6 +128,12 @@ def test_short_run_writes_config_metrics_and_checkpoint(tmp_path):
     assert "behavior.slow_critic.net.0.0.weight" in checkpoint["agent"]
     assert "behavior.ret_norm.high" in checkpoint["agent"]
     assert not list(tmp_path.glob("*.tmp"))  # the atomic write left no temporary file
+    # --video-every 10 (the default): the first evaluation's episode, the 64×64 view drawn 4×
+    # beside the 256×256 render of the same state.
+    import imageio.v2 as imageio
+    (video,) = (tmp_path / "videos").glob("00000000.*")
+    frames = np.stack(list(imageio.mimread(video, memtest=False)))
+    assert frames.shape[1:] == (256, 256 + 4 + 256, 3) and len(frames) == 50  # 50 agent steps per episode
     assert result["eval/length"] == 50
 
 
@@ -223,3 +229,20 @@ def test_a_second_trainer_on_the_same_folder_stops_with_one_line(tmp_path, capsy
     assert code == 2 and len(errors) == 1 and "another train.py is running" in errors[0]
     assert (tmp_path / "metrics.jsonl").read_text() == '{"step": 0}\n'
     holder.close()
+
+
+def test_video_frames_put_the_agents_view_beside_the_render():
+    """Each video frame: the view with each pixel repeated, a white bar, the render of the same step."""
+    from infra.run import side_by_side
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 256, (3, 8, 8, 3), dtype=np.uint8)
+    renders = rng.integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
+    frames = side_by_side(views, renders, gap=2)
+    assert frames.shape == (3, 32, 32 + 2 + 32, 3) and frames.dtype == np.uint8
+    for t in range(3):
+        for row in range(32):
+            for col in range(32):
+                assert np.array_equal(frames[t, row, col], views[t, row // 4, col // 4])
+        assert (frames[t, :, 32:34] == 255).all()
+        assert np.array_equal(frames[t, :, 34:], renders[t])
+    assert side_by_side(None, renders) is renders  # state observations: the render alone

@@ -1,6 +1,7 @@
 r"""Everything a GPU run must show, in one go: ``tools/gpu_check.sh`` (or ``python tools/gpu_check.py``).
 
-1. the device: name, driver, memory;
+1. the device: name, driver, memory; the replay on the GPU gives the batches the replay in host
+   memory gives (tests/test_replay.py, its CUDA case);
 2. ``tools/bench.py`` at 12M: R2-Dreamer and the decoder baseline, fp32 and bf16, eager and
    compiled, with the compile time reported separately and the peak GPU memory;
 3. a short ``train.py --task walker_walk`` run with the defaults (compile, bf16, replay on the
@@ -116,6 +117,11 @@ def main(argv=None) -> int:
     size, batch = ("debug", (4, 16)) if args.quick else ("12M", (16, 64))
     report = {"device": device_info(device), "quick": args.quick, "steps": {}}
     python = sys.executable
+
+    # 1b. Replay on the device gives the batches of the replay in host memory (the CUDA case needs the GPU).
+    code, seconds = run([python, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", "tests/test_replay.py",
+                         "-k", "host_memory"], out / "replay_parity.log", 600)
+    report["steps"]["replay_parity"] = {"exit_code": code, "seconds": seconds}
 
     # 2. The update benchmark: eager and compiled, fp32 and bf16, R2 and the decoder.
     bench = [python, "tools/bench.py", "--size", size, "--device", device, "--batch-size", str(batch[0]),
