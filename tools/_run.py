@@ -190,16 +190,20 @@ def load_replay(run: LoadedRun, max_steps: int = 0, seed: int = 0):
     return replay
 
 
-def check_out(out, run_path: Path) -> Path:
+PICTURES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+
+
+def check_out(out, run_path: Path, suffixes=PICTURES, option: str = "--out") -> Path:
     """--out as a Path; a ToolError when it lies inside the run folder (the tools never write there)."""
     out = Path(out)
-    if out.suffix.lower() not in (".png", ".pdf", ".svg", ".jpg", ".jpeg"):
-        raise ToolError(f"--out {out}: give a .png, .pdf, .svg or .jpg file")
+    if out.suffix.lower() not in suffixes:
+        names = [suffix for suffix in suffixes if suffix != ".jpeg"]
+        raise ToolError(f"{option} {out}: give a {', '.join(names[:-1])} or {names[-1]} file")
     run_real, out_real = run_path.resolve(), out.resolve()
     if out_real == run_real or run_real in out_real.parents:
-        raise ToolError(f"--out {out} lies inside the run folder {run_path}: the tools never write there")
+        raise ToolError(f"{option} {out} lies inside the run folder {run_path}: the tools never write there")
     if out.exists() and out.is_dir():
-        raise ToolError(f"--out {out} is a folder: give a file name")
+        raise ToolError(f"{option} {out} is a folder: give a file name")
     return out
 
 
