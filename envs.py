@@ -4,8 +4,8 @@ Suites: DeepMind Control from pixels or state (any dm_control suite task; the pa
 DMC-Subtle (five DMC tasks whose task-critical object is shrunk), Meta-World MT1 (50
 manipulation tasks, metric the success rate; ``suites/metaworld.py``) and ``synthetic_dot``, a
 tiny numpy-only pixel task for fast tests (``suites/synthetic.py``). This file holds the task
-names, ``make_env``, the observation format, DMC and DMC-Subtle; the argument checks that all
-suites share are in ``suites/__init__.py``.
+names, ``make_env``, the observation format and DMC (DMC-Subtle's edits of the DMC models are in
+``suites/dmc_subtle.py``); the argument checks that all suites share are in ``suites/__init__.py``.
 
 Every environment returns, from ``reset()`` and ``step(action)``, ONE dict of numpy values::
 
@@ -36,6 +36,7 @@ from infra import rendering
 from infra.vector_env import VectorEnv  # noqa: F401  (part of this interface)
 from suites import (FLAGS, check_action, check_obs_args, check_size, import_suite,
                     patch_dm_control_numpy)
+from suites.dmc_subtle import SUBTLE_TASKS, load_subtle
 from suites.metaworld import METAWORLD_NAMES, MetaWorldEnv
 from suites.synthetic import SyntheticDot
 
@@ -48,25 +49,7 @@ DMC_TASKS = [  # the 20 DMC tasks of the paper's runs
     "quadruped_run", "quadruped_walk", "reacher_easy", "reacher_hard", "walker_run",
     "walker_stand", "walker_walk",
 ]
-# DMC-Subtle (paper §4): name -> (domain, dm_control task, XML edits, task attribute edits).
-# An XML edit is (XPath, attribute, value). The edited XML is compiled afresh, so where MuJoCo
-# derives mass and inertia from the geometry they follow the new sizes (the density-defined
-# ball becomes 12³ times lighter; the pole keeps its 0.1 kg but its inertia shrinks), as in the
-# paper's runs. Reacher and finger write the target size into the model at each episode start
-# from a task attribute, so that attribute is changed (it also sets their success tolerance).
-SUBTLE_TASKS: dict[str, tuple[str, str, tuple, dict]] = {
-    "ball_in_cup_catch_subtle": ("ball_in_cup", "catch", (
-        (".//geom[@name='ball']", "size", 0.025 / 12),  # ball radius 0.025 -> 0.002083
-        (".//tendon/spatial[@name='string']", "width", 0.003 / 12)), {}),  # 0.003 -> 0.00025
-    "cartpole_swingup_subtle": ("cartpole", "swingup", (  # pole radius 0.045 -> 0.00225
-        (".//default/default[@class='pole']/geom", "size", 0.045 / 20),), {}),
-    "finger_turn_subtle": ("finger", "turn_hard", (), {"_target_radius": 0.03 / 2}),
-    "point_mass_subtle": ("point_mass", "easy", (  # 0.015 -> 0.0025 and 0.01 -> 0.001667
-        (".//geom[@name='target']", "size", 0.015 / 6),
-        (".//geom[@name='pointmass']", "size", 0.01 / 6)), {}),
-    "reacher_subtle": ("reacher", "hard", (), {"_target_size": 0.015 / 3}),
-}
-
+# DMC-Subtle's five tasks and their edits: suites/dmc_subtle.py.
 TASKS: dict[str, list[str]] = {
     "dmc": list(DMC_TASKS),
     "dmc_subtle": list(SUBTLE_TASKS),
@@ -123,48 +106,6 @@ def check_task(name: str) -> str:
 
 
 # ------------------------------------------------------------------------------ DMC, DMC-Subtle
-
-
-def edit_xml(xml, edits) -> str:
-    """Return the MJCF ``xml`` (str or bytes) with each (XPath, attribute, value) edit applied.
-
-    Raises:
-        ValueError: an XPath matches no element (the dm_control XML changed).
-    """
-    from lxml import etree
-
-    root = etree.fromstring(xml.encode() if isinstance(xml, str) else xml)
-    for path, attribute, value in edits:
-        element = root.find(path)
-        if element is None:
-            raise ValueError(f"no element {path} in the MJCF model: the DMC-Subtle edits need "
-                             "updating for this dm_control version")
-        element.set(attribute, repr(float(value)))
-    return etree.tostring(root, encoding="unicode")
-
-
-def _load_subtle(suite, name: str, seed: int):
-    """dm_control's task object (arguments, seeded random state, control timestep, time limit
-    as ``suite.load`` builds them) on the physics compiled from the edited XML of the domain
-    (with its assets); returns (environment, domain)."""
-    from dm_control.rl import control
-
-    domain, task_name, xml_edits, task_attrs = SUBTLE_TASKS[name]
-    env = suite.load(domain, task_name, task_kwargs={"random": seed})
-    if xml_edits:
-        module = getattr(suite, domain)
-        xml, assets = module.get_model_and_assets()
-        physics = module.Physics.from_xml_string(edit_xml(xml, xml_edits), assets)
-        env = control.Environment(physics, env.task, time_limit=module._DEFAULT_TIME_LIMIT,
-                                  control_timestep=env.control_timestep())
-    for attr, value in task_attrs.items():
-        if not hasattr(env.task, attr):
-            raise RuntimeError(f"dm_control's {domain} task has no attribute {attr!r}; "
-                               "the DMC-Subtle edits need updating")
-        setattr(env.task, attr, value)
-    return env, domain
-
-
 class DMCEnv:
     r"""A dm_control suite task (or a DMC-Subtle variant) in the observation-dict format.
 
@@ -197,7 +138,7 @@ class DMCEnv:
         suite = import_suite("dm_control.suite", "dm-control")
         patch_dm_control_numpy()
         if task in SUBTLE_TASKS:
-            self._env, domain = _load_subtle(suite, task, seed)
+            self._env, domain = load_subtle(suite, task, seed)
         else:
             parsed = _parse_dmc_name(task)
             if parsed is None:

@@ -26,7 +26,7 @@ import torch
 import fast
 from agent import Agent
 from infra import checkpoint
-from infra.cli import ConfigError, check_positive, field, parse_args as _parse_args
+from infra.cli import ConfigError, check_config, field, parse_args as _parse_args
 from infra.memory import keep_freed_memory
 from infra.run import NonFiniteUpdates, Run, Stopped, dry_run, resolve_device, seed_everything
 
@@ -256,32 +256,6 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
 
 
 # ------------------------------------------------------------------------------- entry points
-def check_config(cfg: Config) -> None:
-    """Raise ConfigError with one clear line for a value that cannot work."""
-    check_positive(cfg, ("steps", "envs", "train_ratio", "batch_size", "batch_length", "action_repeat", "image_size",
-                         "eval_every", "eval_episodes", "log_every", "replay_capacity", "horizon", "warmup",
-                         "max_skips", "discount_horizon", "slow_critic_every", "bins", *MODEL_FIELDS))
-    if cfg.pretrain < 0 or cfg.video_every < 0 or cfg.video_size < 16:
-        raise ConfigError("--pretrain and --video-every must be 0 or more, --video-size 16 or more")
-    if cfg.batch_size * cfg.batch_length < 2:
-        raise ConfigError("--batch-size × --batch-length must be at least 2: the R2 correlation needs samples")
-    if cfg.image_size % 16:
-        raise ConfigError(f"--image-size must be a multiple of 16 (four 2× poolings), got {cfg.image_size}")
-    if cfg.deter % cfg.blocks:
-        raise ConfigError(f"--deter {cfg.deter} must be divisible by --blocks {cfg.blocks}")
-    if cfg.bins % 2 == 0:
-        raise ConfigError(f"--bins must be odd (a bin at exactly 0), got {cfg.bins}")
-    if cfg.replay_capacity // cfg.envs < cfg.batch_length + 1:
-        raise ConfigError("--replay-capacity must hold at least batch_length + 1 steps per env")
-    if cfg.rep_loss == "dreamerpro" and cfg.obs != "pixels":
-        raise ConfigError("--rep-loss dreamerpro augments images: use it with --obs pixels")
-    import envs
-    try:
-        envs.check_task(cfg.task)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-
-
 def parse_args(argv=None) -> Config:
     """Config from the command line: defaults, then the --size preset, then the flags."""
     def list_tasks(args):
@@ -294,7 +268,7 @@ def parse_args(argv=None) -> Config:
 
 def main(cfg: Config) -> dict:
     """Check ``cfg``, set up the process (fast forms, allocator, seeds), then train or dry-run."""
-    check_config(cfg)
+    check_config(cfg, MODEL_FIELDS)
     device = resolve_device(cfg.device)
     fast.enable(cfg.fast)
     if device.type == "cpu" and cfg.fast and cfg.keep_freed_memory:

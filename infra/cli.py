@@ -3,7 +3,8 @@ r"""The command line of train.py, generated from its ``Config`` dataclass.
 Every field becomes a ``--flag`` (underscores → hyphens) with the field's type, its choices and
 its help text (``field(..., metadata={"help": ...})``); booleans get ``--flag/--no-flag``. The
 ``--size`` preset is applied before explicit flags. Bad input (unknown flag, bad choice, a word
-where a number belongs) is a ``ConfigError``: one line, no traceback.
+where a number belongs) is a ``ConfigError``: one line, no traceback; so is a value that cannot
+work (``check_config``, run before anything is built or written).
 """
 
 from __future__ import annotations
@@ -78,3 +79,30 @@ def check_positive(cfg, names) -> None:
         if value <= 0:
             kind = "a positive integer" if isinstance(value, int) else "positive"
             raise ConfigError(f"--{name.replace('_', '-')} must be {kind}, got {value}")
+
+
+def check_config(cfg, model_fields) -> None:
+    """ConfigError with one clear line for a value of train.py's ``Config`` that cannot work
+    (``model_fields``: the size preset's fields, all positive)."""
+    check_positive(cfg, ("steps", "envs", "train_ratio", "batch_size", "batch_length", "action_repeat", "image_size",
+                         "eval_every", "eval_episodes", "log_every", "replay_capacity", "horizon", "warmup",
+                         "max_skips", "discount_horizon", "slow_critic_every", "bins", *model_fields))
+    if cfg.pretrain < 0 or cfg.video_every < 0 or cfg.video_size < 16:
+        raise ConfigError("--pretrain and --video-every must be 0 or more, --video-size 16 or more")
+    if cfg.batch_size * cfg.batch_length < 2:
+        raise ConfigError("--batch-size × --batch-length must be at least 2: the R2 correlation needs samples")
+    if cfg.image_size % 16:
+        raise ConfigError(f"--image-size must be a multiple of 16 (four 2× poolings), got {cfg.image_size}")
+    if cfg.deter % cfg.blocks:
+        raise ConfigError(f"--deter {cfg.deter} must be divisible by --blocks {cfg.blocks}")
+    if cfg.bins % 2 == 0:
+        raise ConfigError(f"--bins must be odd (a bin at exactly 0), got {cfg.bins}")
+    if cfg.replay_capacity // cfg.envs < cfg.batch_length + 1:
+        raise ConfigError("--replay-capacity must hold at least batch_length + 1 steps per env")
+    if cfg.rep_loss == "dreamerpro" and cfg.obs != "pixels":
+        raise ConfigError("--rep-loss dreamerpro augments images: use it with --obs pixels")
+    import envs
+    try:
+        envs.check_task(cfg.task)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None

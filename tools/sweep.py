@@ -263,7 +263,7 @@ def make_jobs(tasks_text: str, seeds_text: str, flags: list, root: str, suite: s
             try:
                 with _common.no_rendering():
                     cfg = train.parse_args(args + flags)
-                    train.check_config(cfg)
+                    train.check_config(cfg, train.MODEL_FIELDS)
                     folder = suite or suite_folder(task, listed_suite, cfg.obs, envs)
             except (train.ConfigError, ValueError) as exc:
                 raise ToolError(f"train.py would refuse {task} (seed {seed}): {exc}") from None
