@@ -68,11 +68,15 @@ class SyntheticDot:
         image[(x[None, :] - px) ** 2 + (y[:, None] - py) ** 2 <= self._radius ** 2] = (255, 0, 0)
         return image
 
+    def _render(self) -> np.ndarray:
+        """The observation image (every env's observation render has this name; tools/bench.py times it)."""
+        return self.render()
+
     def _observation(self, reward: float, is_first: bool, is_last: bool) -> dict:
         """Assemble the observation dict."""
         out = {}
         if self._obs == "pixels":
-            out["image"] = self.render()
+            out["image"] = self._render()
         else:
             out["state"] = self._position.astype(np.float32)
         out.update(reward=np.float32(reward), is_first=is_first, is_last=is_last,
