@@ -141,7 +141,8 @@ def main(argv=None) -> int:
     shutil.rmtree(run_dir, ignore_errors=True)
     envs_, steps = (2, 400) if args.quick else (16, 6000)
     common = [python, "train.py", "--task", "walker_walk", "--size", size, "--envs", str(envs_), "--logdir", str(run_dir),
-              "--eval-episodes", str(envs_ if args.quick else 10), "--video-every", "1"]
+              "--eval-episodes", str(envs_ if args.quick else 10), "--video-every", "1",
+              "--log-every", str(steps // 4)]  # training records (the update count) within the short run
     if args.quick:
         common += ["--batch-size", str(batch[0]), "--batch-length", str(batch[1]), "--train-ratio", "32",
                    "--device", "cpu", "--replay-capacity", "4000"]
