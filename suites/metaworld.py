@@ -100,6 +100,7 @@ class MetaWorldEnv:
             self.obs_space = {"state": ((int(env.observation_space.shape[0]),),
                                         np.dtype(np.float32))}
         self._rendered_once = False
+        self._views = {}  # size → mujoco.Renderer of render(size), built at its first call
         self._closed = False
         self._steps = 0
         self._done = True
@@ -121,8 +122,6 @@ class MetaWorldEnv:
     def render(self, size: int = 256) -> np.ndarray:
         """The current state seen by corner2 at ``size`` × ``size``, upright (for videos)."""
         import mujoco
-        if getattr(self, "_views", None) is None:
-            self._views = {}
         if size not in self._views:
             try:
                 self._views[size] = mujoco.Renderer(self._env.model, size, size)
@@ -171,6 +170,6 @@ class MetaWorldEnv:
         """Release the MuJoCo renderer and its GL context (safe to call twice)."""
         if not self._closed:
             self._closed = True
-            for view in (getattr(self, "_views", None) or {}).values():
+            for view in self._views.values():
                 view.close()
             self._env.close()
