@@ -137,6 +137,20 @@ def open_envs(cfg, seed: int, count: int, evaluation: bool = False):
         return envs.VectorEnv(cfg.task, seed, count, **kwargs)
 
 
+def eval_env_count(episodes: int, envs: int) -> int:
+    """How many envs an evaluation of ``episodes`` opens: it plays rounds of one episode per env.
+
+    The smallest count from min(episodes, envs) up to 2·envs that divides ``episodes`` (no
+    episode played only to be dropped: 10 episodes with 4 envs take 5 envs and 2 rounds, not 4
+    envs and 3 rounds of which 2 episodes are wasted); where none does, the fewest envs that
+    play the same number of rounds as min(episodes, envs) (9 episodes, 4 envs: 3 rounds of 3).
+    """
+    low = min(episodes, envs)
+    rounds = math.ceil(episodes / low)
+    return next((n for n in range(low, min(episodes, 2 * envs) + 1) if episodes % n == 0),
+                math.ceil(episodes / rounds))
+
+
 def env_seed(cfg, step: int) -> int:
     """Seed of env 0: ``seed`` for a fresh run. The envs' state cannot be checkpointed, so a run
     resumed at frame ``step`` starts new episodes, from a seed drawn from (seed, step) so that
@@ -217,7 +231,8 @@ class Run:
         """Envs, agent and replay (restored from the checkpoint), then the run folder's first write."""
         cfg, p = self.cfg, self.progress
         self.train_envs = open_envs(cfg, env_seed(cfg, p.step), cfg.envs)
-        self.eval_envs = open_envs(cfg, env_seed(cfg, p.step), min(cfg.eval_episodes, cfg.envs), evaluation=True)
+        self.eval_envs = open_envs(cfg, env_seed(cfg, p.step), eval_env_count(cfg.eval_episodes, cfg.envs),
+                                    evaluation=True)
         with env_setup_errors():
             self.obs = self.train_envs.reset()  # new episodes, after a resume too (env state is not saved)
         envs_ = self.train_envs

@@ -247,3 +247,20 @@ def test_video_frames_put_the_agents_view_beside_the_render():
         assert (frames[t, :, 32:34] == 255).all()
         assert np.array_equal(frames[t, :, 34:], renders[t])
     assert side_by_side(None, renders) is renders  # state observations: the render alone
+
+
+def test_evaluation_envs_waste_no_episode_where_a_count_allows():
+    """An evaluation plays rounds of one episode per env: the count opened never takes more rounds
+    than min(episodes, envs) envs would, and plays no episode only to drop it whenever a count
+    between min(episodes, envs) and 2·envs divides the episodes."""
+    from infra.run import eval_env_count
+    assert eval_env_count(10, 4) == 5 and eval_env_count(5, 4) == 5 and eval_env_count(10, 16) == 10
+    assert eval_env_count(100, 4) == 4 and eval_env_count(9, 4) == 3 and eval_env_count(1, 1) == 1
+    for episodes in range(1, 41):
+        for envs in range(1, 17):
+            n, low = eval_env_count(episodes, envs), min(episodes, envs)
+            rounds = -(-episodes // n)
+            assert 1 <= n <= min(episodes, 2 * envs)
+            assert rounds <= -(-episodes // low)
+            if any(episodes % k == 0 for k in range(low, min(episodes, 2 * envs) + 1)):
+                assert n * rounds == episodes, (episodes, envs, n)

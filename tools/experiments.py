@@ -72,7 +72,7 @@ from tools._common import ToolError  # noqa: E402
 # ==================================================================================================
 # THE CPU SCALE, in one table. The frames are placeholders until the lead has measured what the
 # 2-core CPU affords (docs/experiments.md, "The cpu scale"). Each run is
-#     python train.py --recipe cpu --steps FRAMES <the arm's flags>,   seeds CPU_SEEDS.
+#     python train.py CPU_TRAIN_FLAGS --steps FRAMES <the arm's flags>,   seeds CPU_SEEDS.
 CPU_SEEDS = (0, 100, 200)
 CPU = {
     # experiment      tasks                                       frames   arms
@@ -85,7 +85,9 @@ CPU = {
     "speed":        (("walker_walk",),                            None,   ("r2", "dreamer", "dreamerpro")),
     "distracting":  (("dcs_walker_stand",),                       30_000, ("r2", "dreamer", "r2-shift")),
 }
-CPU_TRAIN_FLAGS = ("--recipe", "cpu")  # train.py's CPU recipe: the small model, CPU-friendly numbers
+# train.py's CPU recipe (the small model, CPU-friendly numbers), evaluated as the paper does every 10k
+# frames but on 5 greedy episodes, not 10 (an evaluation costs about a third of a run's time here).
+CPU_TRAIN_FLAGS = ("--recipe", "cpu", "--eval-every", "10000", "--eval-episodes", "5")
 CPU_BENCH_FLAGS = ("--size", "small", "--batch-length", "32", "--reps", "3", "--threads", "2")
 # ==================================================================================================
 
