@@ -189,13 +189,12 @@ class Agent(nn.Module):
         dtype = next(self.parameters()).dtype  # the context latent in the weights' dtype (float32)
         return batch, sample["stoch"][:, 0].to(dtype), sample["deter"][:, 0].to(dtype)
 
-    def projection_rank(self, sample: dict) -> float:
-        """Effective rank of P f_t on a replay sample (the collapse monitor; agents with a projector)."""
-        if not hasattr(self.world_model, "projector"):
-            return float("nan")
+    def latent_ranks(self, sample: dict) -> dict:
+        """Effective ranks of f_t (and of P f_t, agents with a projector) on a replay sample: the
+        collapse monitor, as floats (``WorldModel.latent_ranks``)."""
         batch, stoch0, deter0 = self.split_sample(sample)
         with torch.no_grad(), self._autocast(next(self.parameters()).device):
-            return float(self.world_model.projection_rank(batch, stoch0, deter0))
+            return {name: float(rank) for name, rank in self.world_model.latent_ranks(batch, stoch0, deter0).items()}
 
     # ---------------------------------------------------------------------------- acting
     def initial_state(self, num_envs: int, device=None):

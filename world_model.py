@@ -148,16 +148,24 @@ class WorldModel(nn.Module):
         return losses, {}
 
     @torch.no_grad()
-    def projection_rank(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor) -> torch.Tensor:
-        r"""Effective rank of the projected latents P f_t on a batch (the collapse monitor, paper §2).
+    def latent_ranks(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor) -> dict:
+        r"""Effective ranks of the posterior features f_t and of the projections P f_t on a batch.
 
-        A no-grad forward pass (encoder, posterior, projector) for the updates that are logged.
-        Returns a scalar tensor; only for the agents with a projector (r2, infonce).
+        The collapse monitor (paper §2; ``r2_loss.effective_rank``): a rank falling towards 1 means
+        the representation has collapsed onto few directions. The feature rank is every agent's
+        (decoder, DreamerPro and the contrastive agents alike), the projection rank only that of
+        the agents with a projector (r2, infonce). A no-grad forward pass (encoder, posterior,
+        projector) of the (B, T) batch, N = B·T rows, for the updates that are logged.
+        Returns {"feature": scalar tensor[, "projection": scalar tensor]}.
         """
         embed = self.encoder(batch)
         post = self.rssm.observe(stoch, deter, batch["prev_action"], embed, batch["is_first"])
         feat = self.rssm.feature(post["stoch"], post["deter"])
-        return effective_rank(self.projector(feat.reshape(-1, feat.shape[-1])))
+        feat = feat.reshape(-1, feat.shape[-1])
+        ranks = {"feature": effective_rank(feat)}
+        if hasattr(self, "projector"):
+            ranks["projection"] = effective_rank(self.projector(feat))
+        return ranks
 
     def loss(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor):
         r"""World-model losses on one replay batch (paper §3; scales are applied by the caller).

@@ -364,8 +364,10 @@ class Run:
             if p.skips_in_a_row >= self.cfg.max_skips:
                 raise self.non_finite_stop(sample)
         if p.step >= p.next_log:
-            if hasattr(agent.world_model, "projector"):  # the collapse monitor, on this batch
-                metrics[f"wm/{self.cfg.rep_loss}/effective_rank"] = agent.projection_rank(self.to_device(sample))
+            ranks = agent.latent_ranks(self.to_device(sample))  # the collapse monitor, on this batch
+            metrics["wm/feature_rank"] = ranks["feature"]
+            if "projection" in ranks:
+                metrics[f"wm/{self.cfg.rep_loss}/effective_rank"] = ranks["projection"]
             self.logger.write(p.step, {f"train/{k}": v for k, v in metrics.items()}
                               | {"opt/updates": int(agent.updates), "opt/skipped": int(agent.skipped)})
             while p.next_log <= p.step:

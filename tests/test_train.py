@@ -119,6 +119,7 @@ def test_short_run_writes_config_metrics_and_checkpoint(tmp_path):
     train_logs = [r for r in records if "train/loss/total" in r]
     assert train_logs and all(np.isfinite(r["train/loss/total"]) for r in train_logs)
     assert "train/wm/r2/effective_rank" in train_logs[0]  # the collapse monitor is logged
+    assert "train/wm/feature_rank" in train_logs[0]  # and the rank of f_t, every agent's
     # Frames per update: B·T·repeat/train_ratio = 4·8·2/8 = 8, started after 66 iterations.
     updates = train_logs[-1]["opt/updates"]
     assert 0 < updates <= 800 / 8

@@ -48,8 +48,10 @@ def test_loss_returns_the_five_named_finite_losses_and_shapes():
     for name, value in metrics.items():
         assert torch.isfinite(value).all() and not value.requires_grad, name
     assert "r2/diag_mean" in metrics and "r2/offdiag_sq" in metrics
-    rank = model.projection_rank(batch, *context(model))  # the collapse monitor, asked for separately
+    ranks = model.latent_ranks(batch, *context(model))  # the collapse monitor, asked for separately
+    rank = ranks["projection"]
     assert 1.0 <= rank.item() <= model.encoder.out_features and not rank.requires_grad
+    assert 1.0 <= ranks["feature"].item() <= 4 * 4 + 32 and not ranks["feature"].requires_grad
     assert post["stoch"].shape == (B, T, 4, 4) and post["deter"].shape == (B, T, 32)
     assert post["feat"].shape == (B, T, 4 * 4 + 32) and post["feat"].requires_grad  # not detached (repval)
 
@@ -160,5 +162,7 @@ def test_decoder_baseline_replaces_r2_with_the_reconstruction_loss():
     assert recon.shape == (B, T, 16, 16, 3) and ((recon > 0) & (recon < 1)).all()
     expected = (recon - batch["image"].float() / 255).square().sum((-3, -2, -1)).mean()
     torch.testing.assert_close(losses["image"], expected)
+    ranks = model.latent_ranks(batch, *context(model))  # no projector: the feature rank alone
+    assert set(ranks) == {"feature"} and 1.0 <= ranks["feature"].item() <= 4 * 4 + 32
     with pytest.raises(ValueError):
         WorldModel({"image": ((16, 16, 3), torch.uint8)}, A, rep_loss="nope", **SIZES)
