@@ -331,6 +331,34 @@ def test_report_of_fake_runs_writes_the_table_and_the_figures(capsys, tmp_path):
     assert "11 started, 10 finished" in text  # started: 3 + 2 + 3 + 3
 
 
+def test_report_shows_the_collapse_monitor_of_each_arm(capsys, tmp_path):
+    """The monitor's final value of a run is the mean of its last 3 logged values; the table gives
+    mean [min, max] over the runs of an arm, and only the monitors an arm logs."""
+    tasks, frames, arms = experiments.CPU["augmentation"]
+    task = tasks[0]
+    ranks = {"r2": ([9, 8, 7, 6, 5], [1, 2, 3, 4, 5]), "dreamerpro-noaug": ([5, 4, 3, 2, 1], [9, 9, 9, 1, 2])}
+    for arm, per_seed in ranks.items():
+        for seed, values in zip(experiments.CPU_SEEDS, per_seed):
+            folder = Path(experiments.run_folder(str(tmp_path), "cpu", "augmentation", arm, task, seed))
+            make_run(folder, task, experiments.arm_settings(arm)["rep_loss"], {0: 0.0, frames: 500.0})
+            with open(folder / "metrics.jsonl", "a") as file:
+                for index, value in enumerate(values):
+                    record = {"step": 1000 * (index + 1), "train/wm/feature_rank": float(value)}
+                    if arm == "r2":
+                        record["train/wm/r2/diag_mean"] = 0.5
+                    file.write(json.dumps(record) + "\n")
+    code, lines, err = run(capsys, "report", "augmentation", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
+    assert code == 0, err
+    text = "\n".join(lines)
+    # r2: seeds' last three (7, 6, 5) → 6 and (3, 4, 5) → 4; DreamerPro without: (3, 2, 1) → 2 and (9, 1, 2) → 4
+    row = next(line for line in lines if line.startswith(f"| {task} | effective rank of f_t |"))
+    cells = row.split(" | ")[2:]
+    assert cells[0] == "5 [4, 6] (2)" and cells[2].rstrip(" |") == "3 [2, 4] (2)" and cells[1] == "—"
+    assert f"| {task} | mean diag(C) | 0.5 [0.5, 0.5] (2) | — | — |" in text
+    assert "prototypes used" not in text and "## Collapse monitor" in text
+    assert (tmp_path / "cpu" / "augmentation" / "report" / "augmentation_monitor.png").stat().st_size > 10_000
+
+
 def test_report_counts_runs_and_leaves_out_runs_of_another_agent(capsys, tmp_path):
     tasks, frames, arms = experiments.CPU["metaworld"]
     folder = Path(experiments.run_folder(str(tmp_path), "cpu", "metaworld", arms[0], tasks[0], 0))

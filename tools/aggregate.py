@@ -307,6 +307,17 @@ def curves_figure(panels: dict, labels: dict | None = None, columns: int = 4):
     return plot.make_figure(groups, {}, (), columns=columns, xlim="runs", labels=labels)
 
 
+def monitor_figure(panels: dict, labels: dict | None = None, columns: int = 4):
+    """Training-metric curves (the collapse monitor), mean over seeds with their min–max band.
+    ``panels``: {(title, metric key): {agent: [{frame: value} per seed]}}; the title heads the panel."""
+    from tools import plot
+    groups = {(title, "pixels"): {agent: plot.Group(title, "pixels", agent, key, [], seeds)
+                                  for agent, seeds in agents.items() if any(seeds)}
+              for (title, key), agents in panels.items()}
+    groups = {panel: agents for panel, agents in groups.items() if agents}
+    return plot.make_figure(groups, {}, (), columns=columns, xlim="runs", labels=labels)
+
+
 def save(fig, path) -> None:
     import matplotlib.pyplot as plt
     try:

@@ -115,6 +115,15 @@ AGENTS = ("r2", "dreamer", "infonce", "dreamerpro")
 AGAINST_BASELINES = (("r2", "dreamer"), ("r2", "infonce"), ("r2", "dreamerpro"))
 SUITE_NAMES = {"dmc": "DMC", "dmc_subtle": "DMC-Subtle", "metaworld": "Meta-World MT1",
                "distracting": "Distracting Control Suite"}
+# The collapse monitor in the reports (train metrics, logged every --log-every frames): the effective rank
+# exp(H(σ/Σσ)) of the posterior features f_t (every agent), of R2's projections P f_t and R2's mean diag(C),
+# the number of DreamerPro's prototypes that the batch's Sinkhorn targets use.
+MONITORS = {"train/wm/feature_rank": "effective rank of f_t",
+            "train/wm/r2/effective_rank": "effective rank of P f_t",
+            "train/wm/r2/diag_mean": "mean diag(C)",
+            "train/wm/dreamerpro/prototypes_used": "prototypes used"}
+MONITOR_LAST = 3  # a run's final monitor value: the mean of its last 3 logged values
+
 # The distractions of the `distracting` experiment, at both scales (docs/benchmarks.md): colour and camera
 # moving within each episode (the camera jitter of the paper's limitations), the suite's easy preset.
 DISTRACTING_FLAGS = ("--distraction", "color,camera", "--distraction-difficulty", "easy", "--distraction-dynamic")
@@ -427,6 +436,7 @@ class RunResult:
     path: Path
     points: dict  # {frame: raw score} of its evaluations
     final: float | None  # raw final score (None: unfinished)
+    monitors: dict = dataclasses.field(default_factory=dict)  # {MONITORS key: {frame: value}}
 
 
 def arm_settings(arm: str) -> dict:
@@ -454,8 +464,11 @@ def read_results(grid: Grid, root: str, last: int) -> tuple:
                                  + f", not the arm {arm}'s " + ", ".join(f"{n}={v}" for n, v in wrong.items())
                                  + ": left out")
                     continue
-                points = plot.seed_points(_common.read_metrics(path), aggregate.score_key(task))
-                results.append(RunResult(arm, task, seed, path, points, aggregate.final_score(points, grid.frames, last)))
+                records = _common.read_metrics(path)
+                points = plot.seed_points(records, aggregate.score_key(task))
+                monitors = {key: plot.seed_points(records, key) for key in MONITORS}
+                results.append(RunResult(arm, task, seed, path, points, aggregate.final_score(points, grid.frames, last),
+                                         {key: values for key, values in monitors.items() if values}))
     return results, expected
 
 
@@ -531,6 +544,7 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
                 cells.append(f"{score_text(values, task)} ({len(values)}/{len(grid.seeds)})")
             rows.append([task, *cells])
         lines += [aggregate.markdown_table(["task", *(labels[arm] for arm in grid.arms)], rows), ""]
+    lines += monitor_lines(grid, results, labels)
     out_dir.mkdir(parents=True, exist_ok=True)
     panels = {task: {arm: [r.points for r in results if r.arm == arm and r.task == task and r.points]
                      for arm in grid.arms} for task in grid.tasks}
@@ -542,7 +556,46 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
         intervals = out_dir / f"{grid.name}_intervals.png"
         aggregate.save(aggregate.intervals_figure({k: v for k, v in summaries.items() if v}, labels), intervals)
         lines += [f"![aggregate scores with 95 % CIs]({intervals.name})", ""]
+    monitor_panels = {(f"{task}: {MONITORS[key]}", key): {arm: [r.monitors[key] for r in results
+                                                               if r.arm == arm and r.task == task and key in r.monitors]
+                                                         for arm in grid.arms}
+                      for task in grid.tasks for key in MONITORS}
+    monitor_panels = {panel: agents for panel, agents in monitor_panels.items() if any(agents.values())}
+    if monitor_panels:
+        monitor = out_dir / f"{grid.name}_monitor.png"
+        aggregate.save(aggregate.monitor_figure(monitor_panels, labels, args.columns), monitor)
+        lines += [f"![the collapse monitor over training: mean over seeds and min–max band]({monitor.name})", ""]
     return "\n".join(lines)
+
+
+def final_monitor(points: dict) -> float:
+    """A run's final value of a monitor: the mean of its last MONITOR_LAST logged values."""
+    last = list(points.values())[-MONITOR_LAST:]
+    return sum(last) / len(last)
+
+
+def monitor_lines(grid: Grid, results: list, labels: dict) -> list:
+    """The collapse monitor's table: per task and MONITORS key, each arm's final value (mean of a
+    run's last MONITOR_LAST logged values), mean [min, max] over its runs (started runs too)."""
+    rows = []
+    for task in grid.tasks:
+        for key, name in MONITORS.items():
+            cells = []
+            for arm in grid.arms:
+                values = [final_monitor(r.monitors[key]) for r in results
+                          if r.arm == arm and r.task == task and key in r.monitors]
+                cells.append(f"{sum(values) / len(values):.3g} [{min(values):.3g}, {max(values):.3g}] ({len(values)})"
+                             if values else "—")
+            if any(cell != "—" for cell in cells):
+                rows.append([task, name, *cells])
+    if not rows:
+        return []
+    return ["## Collapse monitor", "",
+            f"Training metrics at the end of each run (mean of its last {MONITOR_LAST} logged values; mean [min, max] "
+            "over the runs, (runs)): effective ranks exp(H(σ/Σσ)) of the posterior features f_t (every agent) and of "
+            "R2's projections P f_t, R2's mean diag(C) (→ 1 as P f_t predicts the embedding) and the prototypes "
+            "DreamerPro's Sinkhorn targets use; a rank falling towards 1 is a collapse.", "",
+            aggregate.markdown_table(["task", "monitor", *(labels[arm] for arm in grid.arms)], rows), ""]
 
 
 def report_saliency(grid: Grid, args, out_dir: Path) -> str:
