@@ -19,8 +19,13 @@ Every environment returns, from ``reset()`` and ``step(action)``, ONE dict of nu
     is_terminal  bool                 True only when the task itself terminated (not time limits)
     success      bool                 Meta-World only: success reached on any sub-step of this step
 
-Actions are float arrays of shape (A,) in [-1, 1]. Each env exposes ``obs_space`` (key -> (shape,
-dtype) for the image/state keys), ``action_dim``, ``flags`` (its bool keys) and ``close()``.
+    log_*        np.float32           the env's ``log_keys``: episode statistics so far (e.g. Crafter's
+                                      achievements), logged at the episode's end, never replayed
+
+Actions are float arrays of shape (A,): in [-1, 1] for continuous control, one-hot over A
+choices where the env's ``discrete`` is True (Atari, Crafter, Memory Maze, synthetic_dot_discrete).
+Each env exposes ``obs_space`` (key -> (shape, dtype) for the image/state keys), ``action_dim``,
+``discrete``, ``flags`` (its bool keys), ``log_keys`` and ``close()``.
 ``VectorEnv`` (``infra/vector_env.py``) steps several in separate processes.
 
 Rendering: ``make_env`` chooses MuJoCo's OpenGL backend (``infra.rendering.select_backend``)
@@ -38,10 +43,10 @@ from infra import rendering
 from infra.vector_env import VectorEnv  # noqa: F401  (part of this interface)
 from suites import (FLAGS, check_action, check_obs_args, check_size, import_suite,
                     patch_dm_control_numpy)
-from suites import distracting
+from suites import atari, crafter, distracting, memory_maze
 from suites.dmc_subtle import SUBTLE_TASKS, load_subtle
 from suites.metaworld import METAWORLD_NAMES, MetaWorldEnv
-from suites.synthetic import SyntheticDot
+from suites.synthetic import SyntheticDot, SyntheticDotDiscrete
 
 # ------------------------------------------------------------------------------ task names
 
@@ -59,7 +64,12 @@ TASKS: dict[str, list[str]] = {
     "metaworld": [f"mw_{name}" for name in METAWORLD_NAMES],
     # The Distracting Control Suite on the 20 DMC tasks (an optional extra; suites/distracting.py).
     "distracting": [f"{distracting.PREFIX}{name}" for name in DMC_TASKS],
-    "synthetic": ["synthetic_dot"],
+    # Discrete actions, optional extras (the official code's other suites): suites/atari.py,
+    # suites/crafter.py, suites/memory_maze.py.
+    "atari": list(atari.TASK_NAMES),
+    "crafter": list(crafter.TASK_NAMES),
+    "memorymaze": list(memory_maze.TASK_NAMES),
+    "synthetic": ["synthetic_dot", "synthetic_dot_discrete"],
 }
 
 
@@ -91,7 +101,7 @@ def _parse_dmc_name(name: str) -> tuple[str, str] | None:
 
 def check_task(name: str) -> str:
     """Return the suite of a task name ("dmc", "dmc_subtle", "metaworld", "distracting",
-    "synthetic").
+    "atari", "crafter", "memorymaze", "synthetic").
 
     Raises:
         ValueError: one line naming the closest known tasks and the listing command.
@@ -131,6 +141,8 @@ class DMCEnv:
     """
 
     flags = FLAGS
+    discrete = False
+    log_keys = ()
 
     def __init__(self, task: str, seed: int = 0, obs: str = "pixels", size=(64, 64),
                  action_repeat: int = 2, fast_render: bool = False, episode_frames: int = 1000,
@@ -295,8 +307,8 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
             (``suites.distracting.Distraction``; default: its defaults).
 
     Returns:
-        An env with ``reset()``, ``step(action)``, ``obs_space``, ``action_dim``, ``flags`` and
-        ``close()``.
+        An env with ``reset()``, ``step(action)``, ``obs_space``, ``action_dim``, ``discrete``,
+        ``flags``, ``log_keys`` and ``close()``.
 
     Raises:
         ValueError: unknown task (one line with the closest names) or bad arguments.
@@ -308,7 +320,15 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
         raise ValueError(f"distraction settings apply to the Distracting Control Suite's "
                          f"{distracting.PREFIX}<task> tasks only, not {task!r}")
     if suite_name == "synthetic":
-        return SyntheticDot(seed=seed, obs=obs, size=size, action_repeat=action_repeat)
+        synthetic = SyntheticDotDiscrete if task == "synthetic_dot_discrete" else SyntheticDot
+        return synthetic(seed=seed, obs=obs, size=size, action_repeat=action_repeat)
+    discrete_suites = {"atari": atari, "crafter": crafter, "memorymaze": memory_maze}
+    if suite_name in discrete_suites:
+        module = discrete_suites[suite_name]
+        missing = module.missing_extra()
+        if missing:
+            raise ImportError(missing)
+        return module.make(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat)
     rendering.select_backend()  # before MuJoCo is imported
     if suite_name == "metaworld":
         return MetaWorldEnv(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat,

@@ -56,6 +56,25 @@ RECIPES = {
     "smoke": dict(size="debug", steps=1_000, envs=1, train_ratio=32, batch_size=8, batch_length=16, warmup=10,
                   eval_every=1_000, eval_episodes=1, log_every=250, replay_capacity=5_000, video_every=0, threads=1),
 }
+# Benchmark protocols that differ from the defaults (DMC's), applied when a task of the suite is
+# chosen, before the recipe, the --size preset and the flags: the official code's env configs and run
+# scripts (docs/benchmarks.md). Memory Maze's 100M frames are a cluster's budget.
+SUITE_SETTINGS = {
+    "atari": dict(steps=410_000, envs=1, action_repeat=4, train_ratio=128, eval_episodes=100, size="200M"),
+    "crafter": dict(steps=1_010_000, envs=1, action_repeat=1, train_ratio=512, size="200M"),
+    "memorymaze": dict(steps=100_100_000, envs=1, action_repeat=2, train_ratio=512),
+}
+
+
+def suite_settings(task: str) -> dict:
+    """The benchmark protocol of ``task``'s suite ({} for DMC, Meta-World and unknown names)."""
+    import envs
+    try:
+        return SUITE_SETTINGS.get(envs.check_task(task), {})
+    except ValueError:
+        return {}
+
+
 # A resumed run must agree with its checkpoint on these; other settings (steps, eval_every, lr…) may change.
 RESUME_MUST_MATCH = ("task", "obs", "size", "rep_loss", "image_size", "envs", "action_repeat", *MODEL_FIELDS)
 
@@ -174,8 +193,10 @@ class Config:
                                     "2017's JPEGImages/480p (default: none)")
 
 
-def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.device) -> Agent:
-    """The agent of ``cfg``: the Config's numbers become the modules' keyword arguments."""
+def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.device,
+                discrete: bool = False) -> Agent:
+    """The agent of ``cfg``: the Config's numbers become the modules' keyword arguments
+    (``discrete``: the env's actions are one-hot over ``action_dim`` choices)."""
     model = {name: getattr(cfg, name) for name in MODEL_FIELDS}
     model.update(rep_loss=cfg.rep_loss, r2_lambda=cfg.r2_lambda, free_nats=cfg.free_nats, unimix=cfg.unimix,
                  bins=cfg.bins)
@@ -192,7 +213,7 @@ def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.dev
     names = ("dyn", "rep", "r2", "reward", "cont", "policy", "value", "repval")
     scales = {name: getattr(cfg, f"scale_{name}") for name in names if not (name == "r2" and cfg.rep_loss != "r2")}
     amp = cfg.amp if cfg.amp is not None else bf16_is_fast(device)
-    agent = Agent(obs_space, action_dim, model=model, behavior=behavior, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2),
+    agent = Agent(obs_space, action_dim, discrete, model=model, behavior=behavior, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2),
                   eps=cfg.eps, agc=cfg.agc, agc_pmin=cfg.agc_pmin, warmup=cfg.warmup, amp=amp,
                   loss_scales=scales, augment=cfg.augment, shift_pad=cfg.shift_pad).to(device)
     if cfg.compile if cfg.compile is not None else device.type == "cuda":
@@ -210,7 +231,7 @@ def train(cfg: Config) -> dict:
     (``infra.cli.default_logdir``): the same command finds it again and resumes.
     """
     if not cfg.logdir:
-        cfg = dataclasses.replace(cfg, logdir=default_logdir(cfg, RECIPES, SIZES))
+        cfg = dataclasses.replace(cfg, logdir=default_logdir(cfg, RECIPES, SIZES, suite_settings))
         print(f"run folder: {cfg.logdir}", file=sys.stderr)
     with Run(cfg, build_agent, RESUME_MUST_MATCH) as run:
         if run.complete:
@@ -265,7 +286,8 @@ def updates_due(progress, frames_per_update: float, pretrain: int = 0) -> int:
 
 
 def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: int = 0) -> dict | None:
-    r"""Mean return (and Meta-World success rate) of the greedy policy over ``episodes`` (paper §4).
+    r"""Mean return (and Meta-World success rate, and the env's ``log_*`` statistics at each
+    episode's end) of the greedy policy over ``episodes`` (paper §4).
 
     Runs rounds of one episode per env; after its first is_last an env's later data is ignored.
     (Env i of n plays episodes i, n + i, …: the Distracting Control Suite's evaluation envs give
@@ -276,6 +298,7 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
     Returns None as soon as ``stop.signal`` is set (the run is being stopped).
     """
     returns, lengths, successes, frames, renders = [], [], [], [], []
+    stats = {key: [] for key in getattr(env, "log_keys", ())}
     while len(returns) < episodes:
         obs = env.reset()
         state = agent.initial_state(env.num_envs, device)
@@ -283,6 +306,7 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
         length = np.zeros(env.num_envs, dtype=np.int64)
         success = np.zeros(env.num_envs, dtype=bool)
         done = np.zeros(env.num_envs, dtype=bool)
+        final = {key: np.zeros(env.num_envs) for key in stats}
         while not done.all():
             if stop is not None and stop.signal is not None:
                 return None
@@ -297,12 +321,17 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
             length[live] += 1
             if "success" in obs:
                 success[live] |= obs["success"][live]
+            for key in stats:  # an episode's statistics as its last step reports them
+                final[key][live] = obs[key][live]
             done |= obs["is_last"]
         take = min(env.num_envs, episodes - len(returns))
         returns += score[:take].tolist()
         lengths += length[:take].tolist()
         successes += success[:take].tolist()
-    result = {"eval/return": float(np.mean(returns)), "eval/length": float(np.mean(lengths))}
+        for key in stats:
+            stats[key] += final[key][:take].tolist()
+    result = {"eval/return": float(np.mean(returns)), "eval/length": float(np.mean(lengths)),
+              **{f"eval/{key}": float(np.mean(values)) for key, values in stats.items()}}
     if "success" in obs:
         result["eval/success"] = float(np.mean(successes))
     if renders:
@@ -312,13 +341,15 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
 
 # ------------------------------------------------------------------------------- entry points
 def parse_args(argv=None) -> Config:
-    """Config from the command line: defaults, then the --size preset, then the flags."""
+    """Config from the command line: defaults, the task suite's protocol (``SUITE_SETTINGS``), the
+    --recipe, the --size preset, then the flags."""
     def list_tasks(args):
         if args.get("list_tasks"):
             import envs
             print(envs.list_tasks())
             raise SystemExit(0)
-    return _parse_args(Config, SIZES, MODEL_FIELDS, argv, "Train R2-Dreamer.", extra=list_tasks, recipes=RECIPES)
+    return _parse_args(Config, SIZES, MODEL_FIELDS, argv, "Train R2-Dreamer.", extra=list_tasks, recipes=RECIPES,
+                       protocols=suite_settings)
 
 
 def main(cfg: Config) -> dict:
@@ -331,6 +362,9 @@ def main(cfg: Config) -> dict:
     if device.type == "cpu" and cfg.fast and cfg.keep_freed_memory:
         keep_freed_memory()
     seed_everything(cfg.seed)
+    if suite_settings(cfg.task):  # shown, since they differ from the DMC defaults of --help
+        print(f"benchmark protocol of {cfg.task}: " + ", ".join(f"{k} {v}" for k, v in suite_settings(cfg.task).items())
+              + " (a --recipe and explicit flags override it)", file=sys.stderr)
     if cfg.dry_run:
         return dry_run(cfg, build_agent)
     return train(cfg)

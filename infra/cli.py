@@ -4,7 +4,8 @@ Every field becomes a ``--flag`` (underscores → hyphens) with the field's type
 its help text (``field(..., metadata={"help": ...})``); booleans get ``--flag/--no-flag`` (a
 switch that is off by default, such as ``--dry-run``, just ``--flag``). ``--help`` groups the
 flags under the ``# --- section ---`` comments of the Config class, as the sheet reads. Settings
-are applied in this order: the defaults, the ``--recipe``, the ``--size`` preset, the explicit
+are applied in this order: the defaults, the benchmark protocol of the task's suite (Atari,
+Crafter and Memory Maze differ from DMC), the ``--recipe``, the ``--size`` preset, the explicit
 flags (which win). Bad input (unknown flag, bad choice, a word where a number belongs) is a
 ``ConfigError``: one line, no traceback; so is a value that cannot work (``check_config``, run
 before anything is built or written).
@@ -70,9 +71,9 @@ def sections(config_cls) -> list[tuple[str, list[str]]]:
 
 
 def parse_args(config_cls, presets: dict, preset_fields, argv=None, description: str = "", extra=None,
-               recipes: dict | None = None):
-    """Build ``config_cls`` from the command line: defaults, the ``--recipe``, the ``--size``
-    preset, then the explicit flags.
+               recipes: dict | None = None, protocols=None):
+    """Build ``config_cls`` from the command line: defaults, the task's benchmark protocol, the
+    ``--recipe``, the ``--size`` preset, then the explicit flags.
 
     Args:
         config_cls: the frozen Config dataclass.
@@ -80,6 +81,8 @@ def parse_args(config_cls, presets: dict, preset_fields, argv=None, description:
         preset_fields: the fields a preset fills (their help says "default: from --size").
         extra: optional callable(args) → None for flags that act and exit (--list-tasks).
         recipes: ``--recipe`` name → dict of field values (a ``size`` among them picks the preset).
+        protocols: optional callable(task) → dict of field values of the task's suite (Atari's
+            action repeat, env count…; a ``size`` among them picks the preset unless the recipe does).
     """
     parser = _Parser(description=description, argument_default=argparse.SUPPRESS,
                      usage="%(prog)s [-h] [--list-tasks] [--recipe NAME] [--task NAME] [--FLAG VALUE ...]")
@@ -95,9 +98,10 @@ def parse_args(config_cls, presets: dict, preset_fields, argv=None, description:
     if extra is not None:
         extra(args)
     args.pop("list_tasks", None)
+    protocol = dict(protocols(args.get("task", config_cls.task))) if protocols else {}
     recipe = dict((recipes or {}).get(args.get("recipe", getattr(config_cls, "recipe", None)), {}))
-    preset = presets[args.get("size", recipe.get("size", config_cls.size))]
-    return config_cls(**{**recipe, **preset, **args})
+    preset = presets[args.get("size", recipe.get("size", protocol.get("size", config_cls.size)))]
+    return config_cls(**{**protocol, **recipe, **preset, **args})
 
 
 def _add_flag(group, item, from_preset: bool) -> None:
@@ -123,17 +127,19 @@ NOT_IDENTITY = ("steps", "logdir", "device", "eval_every", "eval_episodes", "log
                 "keep_freed_memory")
 
 
-def default_logdir(cfg, recipes: dict, presets: dict) -> str:
+def default_logdir(cfg, recipes: dict, presets: dict, protocols=None) -> str:
     r"""The run folder of ``cfg`` when no --logdir is given: ``runs/<task>/<name>``.
 
     The name is ``<obs>-<rep_loss>[-shift]-<size>-seed<seed>`` plus ``-<recipe>`` for a recipe
     other than ``paper`` and ``-<8 hex digits>``, a hash of every other setting that differs from
-    the baseline (the Config that ``cfg``'s recipe and ``--size`` preset alone give, in
-    ``parse_args``'s order), leaving out ``NOT_IDENTITY``. So the same command always finds the
+    the baseline (the Config that ``cfg``'s benchmark protocol, recipe and ``--size`` preset alone
+    give, in ``parse_args``'s order), leaving out ``NOT_IDENTITY``. So the same command always finds the
     same folder, and a run with another seed, agent or learning rate gets its own.
     """
     recipe = getattr(cfg, "recipe", "paper")
-    baseline = type(cfg)(**{**recipes.get(recipe, {}), **presets[cfg.size], "recipe": recipe, "size": cfg.size})
+    protocol = dict(protocols(cfg.task)) if protocols else {}
+    baseline = type(cfg)(**{**protocol, **recipes.get(recipe, {}), **presets[cfg.size], "recipe": recipe,
+                            "task": cfg.task, "size": cfg.size})
     name = f"{cfg.obs}-{cfg.rep_loss}{'-shift' if cfg.augment != 'none' else ''}-{cfg.size}-seed{cfg.seed}"
     if recipe != "paper":
         name += f"-{cfg.recipe}"

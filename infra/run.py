@@ -236,7 +236,7 @@ class Run:
         with env_setup_errors():
             self.obs = self.train_envs.reset()  # new episodes, after a resume too (env state is not saved)
         envs_ = self.train_envs
-        self.agent = self.build_agent(cfg, envs_.obs_space, envs_.action_dim, self.device)
+        self.agent = self.build_agent(cfg, envs_.obs_space, envs_.action_dim, self.device, envs_.discrete)
         report_model(cfg, self.agent)
         spec = replay_spec(envs_.obs_space, envs_.action_dim, cfg.stoch, cfg.classes, cfg.deter)
         replay_device = self.device if cfg.replay_on_device else torch.device("cpu")
@@ -345,7 +345,8 @@ class Run:
         self.scores += obs["reward"]
         for index in np.flatnonzero(obs["is_last"]):
             p.episodes += 1
-            self.logger.write(p.step, {"episode/return": float(self.scores[index])})
+            stats = {f"episode/{key}": float(obs[key][index]) for key in self.train_envs.log_keys}
+            self.logger.write(p.step, {"episode/return": float(self.scores[index]), **stats})
             self.scores[index] = 0.0
         self.logger.progress(p.step, int(self.agent.updates))
 
@@ -469,7 +470,7 @@ def dry_run(cfg, build_agent) -> dict:
             obs = env.reset()
     finally:
         env.close()
-    agent = build_agent(cfg, env.obs_space, env.action_dim, device)
+    agent = build_agent(cfg, env.obs_space, env.action_dim, device, env.discrete)
     report_model(cfg, agent)
     spec = replay_spec(env.obs_space, env.action_dim, cfg.stoch, cfg.classes, cfg.deter)
     if "image" in obs:

@@ -46,8 +46,11 @@ def _make_gym_env(task: str, seed: int, make_env_kwargs: dict):
             obs_spaces["reward"] = spaces.Box(-np.inf, np.inf, (), np.float32)
             for key in self.env.flags:  # is_first, is_last, is_terminal (+ success)
                 obs_spaces[key] = spaces.Box(0, 1, (), np.bool_)
+            for key in self.env.log_keys:  # episode statistics (log_*), float32 scalars
+                obs_spaces[key] = spaces.Box(-np.inf, np.inf, (), np.float32)
             self.observation_space = spaces.Dict(obs_spaces)
-            self.action_space = spaces.Box(-1.0, 1.0, (self.env.action_dim,), np.float32)
+            self.action_space = spaces.Box(-1.0, 1.0, (self.env.action_dim,), np.float32)  # one-hot if discrete
+            self.discrete = bool(self.env.discrete)
 
         def reset(self, *, seed=None, options=None):
             """Reset the wrapped env (it was seeded at construction; ``seed`` is ignored)."""
@@ -163,6 +166,8 @@ class VectorEnv:
         self.obs_space = {key: (space.shape, space.dtype) for key, space in single.spaces.items()
                           if key in ("image", "state")}
         self.action_dim = int(self._vec.single_action_space.shape[0])
+        self.discrete = bool(self._vec.get_attr("discrete")[0])  # actions one-hot over action_dim choices
+        self.log_keys = tuple(key for key in single.spaces if key.startswith("log_"))
 
     @staticmethod
     def _stack(obs: dict) -> dict:
@@ -175,7 +180,8 @@ class VectorEnv:
         return self._stack(obs)
 
     def step(self, actions) -> dict:
-        """Step all envs with ``actions`` (N, A) in [−1, 1]; returns stacked observations."""
+        """Step all envs with ``actions`` (N, A) (in [−1, 1], or one-hot where ``discrete``);
+        returns stacked observations."""
         actions = np.asarray(actions, dtype=np.float32)
         if actions.shape != (self.num_envs, self.action_dim):
             raise ValueError(f"actions must have shape ({self.num_envs}, {self.action_dim}), "

@@ -28,6 +28,18 @@ def check_action(action, action_dim: int) -> np.ndarray:
     return array
 
 
+def check_onehot(action, num_actions: int) -> int:
+    """The index of a one-hot action of shape (num_actions,) (a discrete env's action), with a
+    one-line error for anything else (the official OneHotAction wrapper's check)."""
+    array = check_action(action, num_actions)
+    index = int(np.argmax(array))
+    reference = np.zeros(num_actions)
+    reference[index] = 1.0
+    if not np.allclose(array, reference):
+        raise ValueError(f"a discrete action must be one-hot of shape ({num_actions},), got {np.round(array, 3).tolist()}")
+    return index
+
+
 def check_size(size) -> tuple[int, int]:
     """Validate ``size`` = (height, width) and return it as a tuple of ints."""
     try:

@@ -57,6 +57,8 @@ class MetaWorldEnv:
 
     action_dim = 4
     flags = FLAGS + ("success",)
+    discrete = False
+    log_keys = ()
 
     def __init__(self, task: str, seed: int = 0, obs: str = "pixels", size=(64, 64),
                  action_repeat: int = 2, fast_render: bool = False):

@@ -1,4 +1,5 @@
-r"""``synthetic_dot``: a tiny numpy-only pixel task for fast end-to-end tests of the agent.
+r"""``synthetic_dot`` and ``synthetic_dot_discrete``: tiny numpy-only pixel tasks for fast
+end-to-end tests of the agent (continuous and discrete actions).
 
 Not a benchmark of the paper; it follows the observation format of ``envs`` so the agent, the
 replay and the training loop can be tested in seconds without MuJoCo.
@@ -10,7 +11,7 @@ import math
 
 import numpy as np
 
-from suites import FLAGS, check_action, check_obs_args, check_size
+from suites import FLAGS, check_action, check_obs_args, check_onehot, check_size
 
 
 class SyntheticDot:
@@ -21,11 +22,14 @@ class SyntheticDot:
     Per-frame reward r = −‖p‖₂ / √2 ∈ [−1, 0], summed over the action repeat.
 
     Observations: ``image`` (H, W, 3) uint8 — black background, green disc (radius ≈ 4 px at
-    64×64) at the centre, red disc for the agent drawn on top — or ``state`` = p (2,) float32.
+    64×64) at the centre, red disc for the agent drawn on top — or ``state`` = p (2,) float32;
+    ``log_on_target``: the agent steps of the episode so far that ended with ‖p‖ ≤ the disc radius.
     """
 
     action_dim = 2
+    discrete = False
     flags = FLAGS
+    log_keys = ("log_on_target",)  # agent steps of this episode that ended on the target disc
     step_size = 0.1
 
     def __init__(self, seed: int = 0, obs: str = "pixels", size=(64, 64), action_repeat: int = 2,
@@ -47,6 +51,7 @@ class SyntheticDot:
         self._rng = np.random.default_rng(seed)
         self._position = np.zeros(2)
         self._steps = 0
+        self._on_target = 0
         self._done = True
         self._radius = 0.125  # disc radius in [-1, 1] units: 4 px at 64×64, scales with size
         if obs == "pixels":
@@ -80,13 +85,13 @@ class SyntheticDot:
         else:
             out["state"] = self._position.astype(np.float32)
         out.update(reward=np.float32(reward), is_first=is_first, is_last=is_last,
-                   is_terminal=False)
+                   is_terminal=False, log_on_target=np.float32(self._on_target))
         return out
 
     def reset(self) -> dict:
         """Start an episode at a uniformly random position; returns the first observation."""
         self._position = self._rng.uniform(-1.0, 1.0, size=2)
-        self._steps = 0
+        self._steps = self._on_target = 0
         self._done = False
         return self._observation(0.0, True, False)
 
@@ -94,15 +99,33 @@ class SyntheticDot:
         """Apply the (clipped) action for ``action_repeat`` frames and return the observation."""
         if self._done:
             raise RuntimeError("episode is over (or not started): call reset() before step()")
-        action = np.clip(check_action(action, self.action_dim), -1.0, 1.0)
+        velocity = self._velocity(action)
         reward = 0.0
         for _ in range(self._repeat):
-            self._position = np.clip(self._position + self.step_size * action, -1.0, 1.0)
+            self._position = np.clip(self._position + self.step_size * velocity, -1.0, 1.0)
             reward += -float(np.linalg.norm(self._position)) / math.sqrt(2.0)
         self._steps += 1
+        self._on_target += int(np.linalg.norm(self._position) <= self._radius)
         self._done = self._steps >= self._max_steps
         return self._observation(reward, False, self._done)
+
+    def _velocity(self, action) -> np.ndarray:
+        """The action clipped to [−1, 1]²: the dot's velocity per frame in step_size units."""
+        return np.clip(check_action(action, self.action_dim), -1.0, 1.0)
 
     def close(self) -> None:
         """Nothing to release."""
 
+
+
+class SyntheticDotDiscrete(SyntheticDot):
+    r"""``synthetic_dot_discrete``: the same task with five discrete actions, a one-hot (5,):
+    stay, right, left, up, down (the dot moves step_size per frame along one axis); for the
+    discrete-action agent's end-to-end tests."""
+
+    action_dim = 5
+    discrete = True
+    MOVES = np.array([(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)], dtype=np.float64)
+
+    def _velocity(self, action) -> np.ndarray:
+        return self.MOVES[check_onehot(action, self.action_dim)]

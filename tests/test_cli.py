@@ -48,6 +48,26 @@ def test_recipes_apply_before_the_size_preset_and_the_flags():
         cli.check_config(train.parse_args(["--recipe", name]), train.MODEL_FIELDS)
 
 
+def test_a_suite_s_protocol_applies_before_the_recipe_the_size_and_the_flags():
+    """Atari, Crafter and Memory Maze runs take their benchmark's numbers (the official env configs),
+    DMC keeps the defaults; a recipe, a --size and explicit flags override them, in that order."""
+    atari = train.parse_args(["--task", "atari_pong"])
+    assert (atari.envs, atari.action_repeat, atari.train_ratio, atari.eval_episodes, atari.steps, atari.size) == \
+        (1, 4, 128, 100, 410_000, "200M") and atari.deter == train.SIZES["200M"]["deter"]
+    crafter = train.parse_args(["--task", "crafter_reward"])
+    assert (crafter.envs, crafter.action_repeat, crafter.train_ratio, crafter.size) == (1, 1, 512, "200M")
+    maze = train.parse_args(["--task", "memorymaze_9x9"])
+    assert (maze.envs, maze.action_repeat, maze.steps, maze.size) == (1, 2, 100_100_000, "12M")
+    assert train.parse_args(["--task", "walker_walk"]) == train.parse_args([])  # DMC: the defaults
+    cpu = train.parse_args(["--task", "atari_pong", "--recipe", "cpu"])
+    assert (cpu.envs, cpu.size, cpu.action_repeat) == (4, "small", 4)  # the recipe wins, the repeat stays
+    flags = train.parse_args(["--task", "atari_pong", "--size", "debug", "--action-repeat", "2"])
+    assert (flags.size, flags.action_repeat, flags.envs) == ("debug", 2, 1)
+    assert cli.default_logdir(atari, train.RECIPES, train.SIZES, train.suite_settings) == \
+        "runs/atari_pong/pixels-r2-200M-seed0"  # the protocol is the baseline: no hash
+    assert train.suite_settings("no_such_task") == {}
+
+
 # ------------------------------------------------------------------------------ run folder
 def folder(*args):
     return cli.default_logdir(train.parse_args(list(args)), train.RECIPES, train.SIZES)

@@ -84,3 +84,37 @@ def test_synthetic_dot_is_deterministic_given_the_seed():
 
     np.testing.assert_array_equal(rollout(0), rollout(0))
     assert not np.array_equal(rollout(0), rollout(1))
+
+
+def test_synthetic_dot_discrete_moves_along_one_axis_per_one_hot_action():
+    """synthetic_dot_discrete: a one-hot (5,) of stay, right, left, up, down moves the dot 0.1 per
+    frame along one axis (a scalar loop of the stated moves); anything but a one-hot is refused."""
+    env = envs.make_env("synthetic_dot_discrete", 3, obs="state")
+    assert env.discrete and env.action_dim == 5 and not envs.make_env("synthetic_dot", 0).discrete
+    moves = {0: (0, 0), 1: (1, 0), 2: (-1, 0), 3: (0, 1), 4: (0, -1)}
+    position = env.reset()["state"].astype(np.float64)
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        choice = int(rng.integers(5))
+        for _ in range(2):
+            for axis in range(2):
+                position[axis] = min(max(position[axis] + 0.1 * moves[choice][axis], -1.0), 1.0)
+        obs = env.step(np.eye(5)[choice])
+        np.testing.assert_allclose(obs["state"], position, atol=1e-6)
+    env.reset()
+    for bad in (np.zeros(5), np.full(5, 0.2), np.array([1.0, 1, 0, 0, 0]), np.eye(4)[0]):
+        with pytest.raises(ValueError, match="one-hot|shape"):
+            env.step(bad)
+
+
+def test_synthetic_dot_logs_the_steps_on_the_target():
+    """log_on_target counts the agent steps of the episode that ended on the target disc."""
+    env = envs.make_env("synthetic_dot", 0, obs="state")
+    assert env.log_keys == ("log_on_target",)
+    obs, count = env.reset(), 0
+    assert obs["log_on_target"] == 0 and isinstance(obs["log_on_target"], np.float32)
+    while not obs["is_last"]:
+        obs = env.step(-np.clip(obs["state"] / 0.2, -1, 1))  # steer to the centre
+        count += int(np.linalg.norm(obs["state"]) <= 0.125)
+        assert obs["log_on_target"] == count
+    assert count > 20  # it reaches the target early and stays

@@ -120,6 +120,10 @@ def test_short_run_writes_config_metrics_and_checkpoint(tmp_path):
     assert train_logs and all(np.isfinite(r["train/loss/total"]) for r in train_logs)
     assert "train/wm/r2/effective_rank" in train_logs[0]  # the collapse monitor is logged
     assert "train/wm/feature_rank" in train_logs[0]  # and the rank of f_t, every agent's
+    # The env's log_* statistics: each training episode's at its end, their mean in every evaluation.
+    episodes = [r for r in records if "episode/return" in r]
+    assert episodes and all(0 <= r["episode/log_on_target"] <= 50 for r in episodes)
+    assert all("eval/log_on_target" in r for r in evals)
     # Frames per update: B·T·repeat/train_ratio = 4·8·2/8 = 8, started after 66 iterations.
     updates = train_logs[-1]["opt/updates"]
     assert 0 < updates <= 800 / 8
@@ -140,15 +144,17 @@ def test_short_run_writes_config_metrics_and_checkpoint(tmp_path):
 
 
 # ------------------------------------------------------------------------------ learning
-def random_policy_return(episodes=20, seed=123):
+def random_policy_return(episodes=20, seed=123, task="synthetic_dot"):
     import envs
-    env = envs.make_env("synthetic_dot", seed)
+    env = envs.make_env(task, seed)
     rng = np.random.default_rng(seed)
     total = []
     for _ in range(episodes):
         obs, score = env.reset(), 0.0
         while not obs["is_last"]:
-            obs = env.step(rng.uniform(-1, 1, env.action_dim))
+            action = (np.eye(env.action_dim)[rng.integers(env.action_dim)] if env.discrete
+                      else rng.uniform(-1, 1, env.action_dim))
+            obs = env.step(action)
             score += obs["reward"]
         total.append(score)
     return float(np.mean(total))
@@ -165,6 +171,19 @@ def test_end_to_end_learning_beats_random_policy(tmp_path):
     cfg = small_config(tmp_path, steps=7000, envs=1, batch_size=16, batch_length=16, train_ratio=64,
                        eval_every=7000, eval_episodes=10, lr=3e-4, warmup=50, image_size=32,
                        log_every=1000, replay_capacity=7000)
+    result = train.main(cfg)
+    print(f"random {random_return:.1f}, learned {result['eval/return']:.1f}")
+    assert result["eval/return"] > random_return + 20, (random_return, result)
+
+
+def test_end_to_end_learning_with_discrete_actions(tmp_path):
+    """The discrete-action agent (one-hot policy, 1 % unimix, straight-through samples, greedy
+    argmax in evaluation) learns synthetic_dot_discrete from pixels: five moves (stay, right,
+    left, up, down). The same settings as the continuous test above."""
+    random_return = random_policy_return(task="synthetic_dot_discrete")
+    cfg = small_config(tmp_path, task="synthetic_dot_discrete", steps=7000, envs=1, batch_size=16,
+                       batch_length=16, train_ratio=64, eval_every=7000, eval_episodes=10, lr=3e-4, warmup=50,
+                       image_size=32, log_every=1000, replay_capacity=7000)
     result = train.main(cfg)
     print(f"random {random_return:.1f}, learned {result['eval/return']:.1f}")
     assert result["eval/return"] > random_return + 20, (random_return, result)

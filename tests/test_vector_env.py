@@ -52,3 +52,21 @@ def test_vector_env_metaworld_has_success_key():
         assert obs["success"].shape == (2,) and obs["state"].shape == (2, 39)
     finally:
         vec.close()
+
+
+def test_vector_env_passes_discrete_actions_and_log_keys():
+    """A discrete env's one-hot actions and its log_* statistics pass through the workers."""
+    vec = envs.VectorEnv("synthetic_dot_discrete", 0, 2, obs="state")
+    try:
+        assert vec.discrete and vec.action_dim == 5 and vec.log_keys == ("log_on_target",)
+        obs = vec.reset()
+        assert obs["log_on_target"].shape == (2,) and obs["log_on_target"].dtype == np.float32
+        single = envs.make_env("synthetic_dot_discrete", 0, obs="state")
+        expected = single.reset()
+        for step in range(5):
+            obs, expected = vec.step(np.eye(5)[[1, 2]]), single.step(np.eye(5)[1])
+            np.testing.assert_allclose(obs["state"][0], expected["state"])
+            assert obs["log_on_target"][0] == expected["log_on_target"]
+    finally:
+        vec.close()
+    assert not envs.VectorEnv("synthetic_dot", 0, 1, obs="state").discrete

@@ -103,11 +103,11 @@ def make_env(cfg, seed: int):
                         f"{(str(exc).strip().splitlines() or [type(exc).__name__])[0]}") from None
 
 
-def task_spaces(cfg) -> tuple[dict, int]:
-    """(obs_space, action_dim) of the run's task, from a freshly made env (closed again)."""
+def task_spaces(cfg) -> tuple[dict, int, bool]:
+    """(obs_space, action_dim, discrete) of the run's task, from a freshly made env (closed again)."""
     env = make_env(cfg, cfg.seed)
     try:
-        return dict(env.obs_space), int(env.action_dim)
+        return dict(env.obs_space), int(env.action_dim), bool(env.discrete)
     finally:
         env.close()
 
@@ -136,9 +136,9 @@ def load_run(path, device: str = "cpu", cfg=None) -> LoadedRun:
         saved = checkpoint.load(path / CHECKPOINT)  # torch.load(weights_only=True), map_location cpu
     except checkpoint.CheckpointError as exc:
         raise ToolError(str(exc).split(": move it away")[0]) from None
-    obs_space, action_dim = task_spaces(cfg)
+    obs_space, action_dim, discrete = task_spaces(cfg)
     try:
-        agent = train.build_agent(cfg, obs_space, action_dim, torch_device)
+        agent = train.build_agent(cfg, obs_space, action_dim, torch_device, discrete)
         weights = {name.replace("_orig_mod.", ""): value for name, value in saved["agent"].items()}
         agent.load_state_dict(weights)
     except (RuntimeError, ValueError, KeyError, TypeError, AttributeError) as exc:
