@@ -181,8 +181,13 @@ def test_act_discrete_gives_one_hot_actions():
     obs, state = act_inputs(agent)
     action, _ = agent.act(obs, state, explore=True)
     torch.testing.assert_close(action.sum(-1), torch.ones(3))
-    greedy, _ = agent.act(obs, state, explore=False)
+    greedy, new_state = agent.act(obs, state, explore=False)
     assert ((greedy == 0) | (greedy == 1)).all() and (greedy.sum(-1) == 1).all()
+    # Greedy evaluation is the argmax of the actor's logits on the new posterior's features.
+    stoch, deter, _ = new_state
+    logits = agent.behavior.actor(agent.world_model.rssm.feature(stoch, deter))
+    torch.testing.assert_close(greedy.argmax(-1), logits.argmax(-1))
+    torch.testing.assert_close(new_state[2], greedy)  # the action is the next step's prev_action
 
 
 def test_smoke_update_under_bf16_autocast():

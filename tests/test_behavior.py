@@ -185,6 +185,30 @@ def test_policy_loss_equals_formula():
     torch.testing.assert_close(losses["policy"], expected)
 
 
+def test_discrete_policy_loss_equals_formula():
+    """The one-hot actor (the official "onehot" head): A logits (no std half), p = 0.99 softmax + 0.01/A,
+    REINFORCE on log p(a) of the imagined one-hot action plus η times the categorical entropy."""
+    torch.manual_seed(6)
+    ac = small_actor_critic(discrete=True)
+    assert ac.actor.net[-1].out_features == ACT  # A logits, not the bounded normal's 2A
+    num, horizon = 3, 1
+    action = torch.nn.functional.one_hot(torch.randint(0, ACT, (num, horizon)), ACT).float()
+    traj = {"feat": torch.randn(num, horizon + 1, FEAT), "action": action,
+            "value": torch.randn(num, horizon + 1), "slow_value": torch.randn(num, horizon + 1),
+            "ret": torch.randn(num, horizon) * 3, "weight": torch.rand(num, horizon)}
+    scale = torch.tensor(1.5)
+    replay_feat, batch = torch.randn(1, 3, FEAT), {
+        "reward": torch.zeros(1, 3), "is_terminal": torch.zeros(1, 3, dtype=torch.bool),
+        "is_last": torch.zeros(1, 3, dtype=torch.bool)}
+    losses, _ = ac.loss(traj, scale, replay_feat, batch)
+    probs = 0.99 * ac.actor(traj["feat"][:, :horizon]).softmax(-1) + 0.01 / ACT
+    log_prob = (action * probs.log()).sum(-1)
+    entropy = -(probs * probs.log()).sum(-1)
+    advantage = (traj["ret"] - traj["value"][:, :horizon]) / scale
+    expected = -(traj["weight"] * (log_prob * advantage + 3e-4 * entropy)).mean()
+    torch.testing.assert_close(losses["policy"], expected)
+
+
 def test_entropy_bonus_raises_entropy():
     ac = small_actor_critic(seed=5, entropy=1.0)
     traj = crafted_traj(ac, 0.0)  # zero advantage: only the entropy term acts
