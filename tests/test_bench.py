@@ -85,11 +85,13 @@ def test_bench_thread_counts_profile_and_fast_skip_name_the_rows_and_table_the_o
 
 def test_bench_collection_times_acting_for_each_env_count(tmp_path, monkeypatch):
     monkeypatch.setattr(bench, "matmul_peak", lambda *args, **kwargs: 1.0)
-    result = bench.main(["--size", "debug", "--no-updates", "--env-tasks", "synthetic_dot", "--env-counts", "1,2",
+    result = bench.main(["--size", "debug", "--no-updates", "--env-tasks", "synthetic_dot,synthetic_dot_discrete",
+                         "--env-counts", "1,2",
                          "--env-steps", "4", "--env-block", "2", "--json", str(tmp_path / "bench.json")])
     collection = result["collection"]
     assert collection["act/envs1_ms"] > 0 and collection["act/envs2_ms"] > 0
     assert collection["synthetic_dot/envs2_frames_per_s"] > 0
+    assert collection["synthetic_dot_discrete/envs2_frames_per_s"] > 0  # one-hot random actions
 
 
 def test_bench_run_splits_a_whole_run(tmp_path, capsys):

@@ -234,6 +234,13 @@ def bench_updates(cfg, args, device) -> dict:
     return results
 
 
+def random_actions(rng, num: int, action_dim: int, discrete: bool) -> np.ndarray:
+    """(num, action_dim) float32 random actions: uniform in [−1, 1], or one-hot for a discrete env."""
+    if discrete:
+        return np.eye(action_dim, dtype=np.float32)[rng.integers(action_dim, size=num)]
+    return rng.uniform(-1, 1, (num, action_dim)).astype(np.float32)
+
+
 def bench_collection(args, cfg=None) -> dict:
     """Steps/s of VectorEnv with random actions for each env count, against the bare renderer,
     and (given ``cfg``) ``Agent.act`` of the ``--size`` agent on that many envs' observations.
@@ -274,7 +281,7 @@ def bench_collection(args, cfg=None) -> dict:
                 # Untimed step first: the render cost depends on the scene (a fallen walker
                 # fills the frame differently from the start pose), so the bare renderer draws
                 # the same kind of states that stepping visits.
-                if single.step(rng.uniform(-1, 1, single.action_dim).astype(np.float32))["is_last"]:
+                if single.step(random_actions(rng, 1, single.action_dim, single.discrete)[0])["is_last"]:
                     single.reset()
                 start = time.perf_counter()
                 single._render()  # every env renders through _render
@@ -283,7 +290,7 @@ def bench_collection(args, cfg=None) -> dict:
             for num, vec in vecs.items():
                 start = time.perf_counter()
                 for _ in range(block):
-                    vec.step(rng.uniform(-1, 1, (num, vec.action_dim)).astype(np.float32))
+                    vec.step(random_actions(rng, num, vec.action_dim, vec.discrete))
                 rates[num].append(block * num / (time.perf_counter() - start))
                 if agent is not None:
                     with fast.enabled("fast" in args.forms):
