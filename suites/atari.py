@@ -29,6 +29,25 @@ GAMES = (
     "road_runner", "seaquest", "up_n_down",
 )
 TASK_NAMES = [PREFIX + game for game in GAMES]
+# (random, human) scores per game, the reference points of the human-normalised score
+# (score − random) / (human − random) that Atari 100k results are reported in (Mnih et al., 2015).
+REFERENCE_SCORES = {
+    "alien": (227.8, 7127.7), "amidar": (5.8, 1719.5), "assault": (222.4, 742.0), "asterix": (210.0, 8503.3),
+    "bank_heist": (14.2, 753.1), "battle_zone": (2360.0, 37187.5), "boxing": (0.1, 12.1), "breakout": (1.7, 30.5),
+    "chopper_command": (811.0, 7387.8), "crazy_climber": (10780.5, 35829.4), "demon_attack": (152.1, 1971.0),
+    "freeway": (0.0, 29.6), "frostbite": (65.2, 4334.7), "gopher": (257.6, 2412.5), "hero": (1027.0, 30826.4),
+    "jamesbond": (29.0, 302.8), "kangaroo": (52.0, 3035.0), "krull": (1598.0, 2665.5),
+    "kung_fu_master": (258.5, 22736.3), "ms_pacman": (307.3, 6951.6), "pong": (-20.7, 14.6),
+    "private_eye": (24.9, 69571.3), "qbert": (163.9, 13455.0), "road_runner": (11.5, 7845.0),
+    "seaquest": (68.4, 42054.7), "up_n_down": (533.4, 11693.2),
+}
+
+
+def human_normalised(task: str, score: float) -> float:
+    """(score − random) / (human − random) of ``atari_<game>``: 0 plays like a random policy, 1 like
+    the human tester of Mnih et al. (2015)."""
+    random_score, human_score = REFERENCE_SCORES[task[len(PREFIX):]]
+    return (float(score) - random_score) / (human_score - random_score)
 INSTALL = "pip install -r requirements-atari.txt"
 
 TIME_LIMIT = 108_000  # frames per episode (the emulator's frames; the no-op start not counted)

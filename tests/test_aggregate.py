@@ -202,3 +202,13 @@ def test_summarise_and_improvements_of_agents():
 
 def test_markdown_table():
     assert aggregate.markdown_table(["a", "b"], [[1, "x|y"]]) == "| a | b |\n| --- | --- |\n| 1 | x\\|y |"
+
+
+def test_atari_returns_are_human_normalised():
+    """(return − random) / (human − random) with Mnih et al. (2015)'s scores: 0 at random, 1 at human."""
+    from suites import atari
+    assert set(atari.REFERENCE_SCORES) == set(atari.GAMES)
+    assert aggregate.normalised("atari_pong", 14.6) == pytest.approx(1.0)
+    assert aggregate.normalised("atari_breakout", 1.7) == pytest.approx(0.0)
+    assert aggregate.normalised("atari_boxing", 6.1) == pytest.approx((6.1 - 0.1) / (12.1 - 0.1))
+    assert aggregate.normalised("walker_walk", 500) == 0.5 and aggregate.normalised("mw_reach", 0.3) == 0.3

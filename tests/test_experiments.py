@@ -18,7 +18,8 @@ from tools import experiments, sweep
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = [sys.executable, str(ROOT / "tools" / "experiments.py")]
 PAPER_RUNS = {"dmc": 4 * 20 * 5, "subtle": 4 * 5 * 5, "metaworld": 4 * 50 * 5, "augmentation": 4 * 25 * 5,
-              "batch": 2 * 20 * 5, "saliency": 4 * 1 * 5, "speed": 1, "distracting": 3 * 20 * 5}
+              "batch": 2 * 20 * 5, "saliency": 4 * 1 * 5, "speed": 1, "distracting": 3 * 20 * 5,
+              "atari100k": 2 * 26 * 5}
 # train.py refuses the Distracting Control Suite's runs without its optional extra (one line, tested below).
 DISTRACTING_MISSING = distracting.missing_extra()
 ALL = [pytest.param(name, marks=pytest.mark.skipif(DISTRACTING_MISSING is not None, reason=DISTRACTING_MISSING or ""))
@@ -71,7 +72,10 @@ def test_dry_run_at_the_paper_scale_lists_the_paper_grid(name, capsys, tmp_path)
     words = [shlex.split(line) for line in lines]
     if experiment.kind == "train":
         assert all(line[:2] == ["python", "train.py"] for line in words)
-        assert all(" --steps 1010000 --eval-every 10000 --eval-episodes 10 " in line for line in lines)
+        protocol = f" --steps {experiment.paper_frames} {shlex.join(experiment.paper_flags)} "
+        assert all(protocol in line for line in lines)
+        if name != "atari100k":  # Atari 100k: its own frames, its suite's 100 evaluation episodes
+            assert protocol == " --steps 1010000 --eval-every 10000 --eval-episodes 10 "
         assert {int(line[line.index("--seed") + 1]) for line in words} == set(experiments.PAPER_SEEDS)
         for line in words:
             arm_folder = Path(line[line.index("--logdir") + 1]).relative_to(root / "paper" / name)
@@ -101,8 +105,8 @@ def test_dry_run_at_the_cpu_scale_lists_the_table_and_prints_what_differs(name, 
     if name != "speed":
         assert "seeds: 0,100,200 (the paper's: 0,100,200,300,400)" in err
     if experiments.EXPERIMENTS[name].kind == "train":
-        assert all(f" --recipe cpu --steps {frames} " in line for line in lines)
-        assert f"frames: {frames:,} per run (the paper's: 1,010,000)" in err
+        assert all(f" {shlex.join(experiments.CPU_TRAIN_FLAGS)} --steps {frames} " in line for line in lines)
+        assert f"frames: {frames:,} per run (the paper's: {experiments.EXPERIMENTS[name].paper_frames:,})" in err
         assert "train.py settings of --recipe cpu" in err or "train.py has no --recipe yet" in err
         words = [shlex.split(line) for line in lines]
         assert {line[line.index("--task") + 1] for line in words} == set(tasks)
@@ -216,7 +220,8 @@ class FakeTrain:
 def test_recipe_differences_come_from_train_py_s_parser():
     grid = experiments.make_grid("batch", "cpu")
     assert experiments.recipe_differences(grid, FakeTrain) == [
-        "train.py settings of --recipe cpu: size small (paper 12M), lr 0.0003 (paper 4e-05)"]
+        "train.py settings of --recipe cpu --eval-every 10000 --eval-episodes 5: eval_episodes 5 (paper 10), "
+        "size small (paper 12M), lr 0.0003 (paper 4e-05)"]
 
 
 # ------------------------------------------------------------------------------------ launching

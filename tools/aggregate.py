@@ -69,8 +69,14 @@ def score_key(task: str) -> str:
 
 
 def normalised(task: str, value: float) -> float:
-    """DMC return / 1000; a Meta-World success rate as it is."""
-    return float(value) if task.startswith("mw_") else float(value) / DMC_MAX_RETURN
+    """DMC return / 1000; a Meta-World success rate as it is; an Atari return human-normalised,
+    (return − random) / (human − random) (``suites.atari.human_normalised``)."""
+    if task.startswith("mw_"):
+        return float(value)
+    if task.startswith("atari_"):
+        from suites import atari
+        return atari.human_normalised(task, value)
+    return float(value) / DMC_MAX_RETURN
 
 
 def final_score(points: dict, budget: float, last: int = 1) -> float | None:

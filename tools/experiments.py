@@ -84,6 +84,7 @@ CPU = {
     "saliency":     (("reacher_subtle",),                         None,   ("r2", "dreamer")),  # subtle's runs
     "speed":        (("walker_walk",),                            None,   ("r2", "dreamer", "dreamerpro")),
     "distracting":  (("dcs_walker_stand",),                       30_000, ("r2", "dreamer", "r2-shift")),
+    "atari100k":    (("atari_boxing", "atari_breakout"),          40_000, ("r2",)),
 }
 # train.py's CPU recipe (the small model, CPU-friendly numbers), evaluated as the paper does every 10k
 # frames but on 5 greedy episodes, not 10 (an evaluation costs about a third of a run's time here).
@@ -141,6 +142,8 @@ class Experiment:
     arms: tuple
     pairs: tuple = ()  # (X, Y): the report's P(X > Y)
     flags: tuple = ()  # train.py flags of every run of the experiment (beside each arm's own)
+    paper_frames: int = PAPER_FRAMES  # frames per run at the paper's scale
+    paper_flags: tuple = PAPER_TRAIN_FLAGS  # train.py flags of the paper-scale runs (their evaluations)
 
 
 EXPERIMENTS = {experiment.name: experiment for experiment in (
@@ -167,6 +170,11 @@ EXPERIMENTS = {experiment.name: experiment for experiment in (
                "against R2-Dreamer with --augment shift on the Distracting Control Suite (colour and camera moving "
                "within each episode, easy)", "distracting", ("r2", "dreamer", "r2-shift"),
                (("r2", "dreamer"), ("r2-shift", "r2")), DISTRACTING_FLAGS),
+    Experiment("atari100k", "train", "official code", "not a claim of the paper: R2-Dreamer on the 26 games of "
+               "Atari 100k with discrete actions, against the decoder baseline (the official code's atari100k config "
+               "and run script: 410k frames, train ratio 128, 100 evaluation episodes, the 200M model; "
+               "human-normalised scores)", "atari", ("r2", "dreamer"), (("r2", "dreamer"),),
+               paper_frames=410_000, paper_flags=("--eval-every", "10000")),
 )}
 
 
@@ -214,7 +222,7 @@ def make_grid(name: str, scale: str, arms: str | None = None, tasks: str | None 
     experiment = EXPERIMENTS[name]
     if scale == "paper":
         full_tasks, full_arms, full_seeds = expand(experiment.tasks), list(experiment.arms), list(PAPER_SEEDS)
-        frames = PAPER_FRAMES if experiment.kind == "train" else None
+        frames = experiment.paper_frames if experiment.kind == "train" else None
     else:
         cpu_tasks, frames, cpu_arms = CPU[name]
         full_tasks, full_arms, full_seeds = list(cpu_tasks), list(cpu_arms), list(CPU_SEEDS)
@@ -235,9 +243,10 @@ def run_folder(root: str, scale: str, name: str, arm: str, task: str, seed: int)
     return os.path.join(experiment_folder(root, scale, name), arm, task, f"seed{seed}")
 
 
-def train_flags(scale: str, arm: str, frames: int, extra=()) -> list:
-    """train.py's flags of one run (without --task, --seed, --logdir)."""
-    scale_flags = ["--steps", str(frames), *PAPER_TRAIN_FLAGS] if scale == "paper" else \
+def train_flags(scale: str, arm: str, frames: int, extra=(), paper_flags=PAPER_TRAIN_FLAGS) -> list:
+    """train.py's flags of one run (without --task, --seed, --logdir); ``paper_flags``: the
+    experiment's paper-scale evaluation flags."""
+    scale_flags = ["--steps", str(frames), *paper_flags] if scale == "paper" else \
         [*CPU_TRAIN_FLAGS, "--steps", str(frames)]
     return [*scale_flags, *ARMS[arm][1], *extra]
 
@@ -270,7 +279,7 @@ def train_jobs(grid: Grid, root: str, extra: list) -> list:
     ``sweep.make_jobs``."""
     jobs = []
     for arm in grid.arms:
-        flags = train_flags(grid.scale, arm, grid.frames, [*grid.experiment.flags, *extra])
+        flags = train_flags(grid.scale, arm, grid.frames, [*grid.experiment.flags, *extra], grid.experiment.paper_flags)
         arm_root = os.path.join(experiment_folder(root, grid.scale, grid.name), arm)
         for job in sweep.make_jobs(",".join(grid.tasks), ",".join(map(str, grid.seeds)), flags, arm_root, None,
                                    layout=("{task}", "seed{seed}")):
@@ -307,7 +316,8 @@ def recipe_differences(grid: Grid, train) -> list:
     lines = []
     seen = {}
     for arm in grid.arms:
-        paper = train.parse_args(["--task", grid.tasks[0], *train_flags("paper", arm, PAPER_FRAMES)])
+        e = grid.experiment
+        paper = train.parse_args(["--task", grid.tasks[0], *train_flags("paper", arm, e.paper_frames, (), e.paper_flags)])
         cpu = train.parse_args(["--task", grid.tasks[0], *train_flags("cpu", arm, grid.frames)])
         changed = tuple((item.name, getattr(paper, item.name), getattr(cpu, item.name))
                         for item in dataclasses.fields(paper)
@@ -333,7 +343,7 @@ def differences(grid: Grid, extra: list) -> list:
         if experiment.kind != "speed":
             lines.append(f"seeds: {','.join(map(str, CPU_SEEDS))} (the paper's: {','.join(map(str, PAPER_SEEDS))})")
         if experiment.kind == "train":
-            lines.append(f"frames: {grid.frames:,} per run (the paper's: {PAPER_FRAMES:,})")
+            lines.append(f"frames: {grid.frames:,} per run (the paper's: {experiment.paper_frames:,})")
             lines += recipe_differences(grid, sweep.import_train())
         elif experiment.kind == "saliency":
             lines.append("reads the cpu-scale subtle runs: every difference of `subtle --scale cpu` applies")
@@ -362,9 +372,10 @@ def launch(args, extra: list) -> int:
     if grid.scale == "cpu":
         print_lines(f"{grid.name} at the cpu scale: what differs from the paper (docs/experiments.md)", notes)
     else:
-        print_lines(f"{grid.name} at the paper's scale (§4's protocol: {PAPER_FRAMES:,} frames, seeds "
-                    f"{','.join(map(str, PAPER_SEEDS))}, 10 evaluation episodes every 10,000 frames)",
-                    notes or ["as the paper"])
+        protocol = (f"§4's protocol: {PAPER_FRAMES:,} frames" if grid.experiment.paper_frames == PAPER_FRAMES
+                    else f"{grid.experiment.paper_frames:,} frames")
+        print_lines(f"{grid.name} at the paper's scale ({protocol}, seeds {','.join(map(str, PAPER_SEEDS))}, "
+                    f"train.py {shlex.join(grid.experiment.paper_flags)})", notes or ["as the paper"])
     jobs = [job for _, job in pairs]
     if kind == "train":
         todo, done = sweep.split_finished(jobs)
