@@ -16,7 +16,8 @@ R2-Dreamer at B = 16 and B = 8 (paper §5); ``saliency`` runs ``tools/saliency.p
 ``tools/bench.py`` for the wall-clock comparison (§4). ``distracting`` (the 20 tasks of the
 Distracting Control Suite, an optional extra; ``DISTRACTING_FLAGS``) trains R2-Dreamer, the
 decoder baseline and R2-Dreamer with ``--augment shift`` under colour and camera distraction: the
-question the paper's limitations leave open. ``ARMS`` lists every agent arm and its
+question the paper's limitations leave open; ``atari100k`` (the 26 Atari 100k games, an optional
+extra) runs R2-Dreamer and the decoder baseline with discrete actions as the official code does. ``ARMS`` lists every agent arm and its
 train.py flags; DreamerPro's augmentation (two randomly shifted views, ±3 px) is part of
 ``--rep-loss dreamerpro`` itself (baselines/dreamerpro.py), so its arm needs no ``--augment``.
 
@@ -70,20 +71,20 @@ from tools import _common, aggregate, sweep  # noqa: E402
 from tools._common import ToolError  # noqa: E402
 
 # ==================================================================================================
-# THE CPU SCALE, in one table. The frames are placeholders until the lead has measured what the
-# 2-core CPU affords (docs/experiments.md, "The cpu scale"). Each run is
+# THE CPU SCALE, in one table: what the 2-core CPU affords in a sitting of a few hours per run (the
+# budget's reasons and the measured costs: docs/experiments.md, "The cpu scale"). Each run is
 #     python train.py CPU_TRAIN_FLAGS --steps FRAMES <the arm's flags>,   seeds CPU_SEEDS.
 CPU_SEEDS = (0, 100, 200)
 CPU = {
     # experiment      tasks                                       frames   arms
-    "dmc":          (("walker_stand", "reacher_easy"),            30_000, ("r2", "dreamer")),
-    "subtle":       (("reacher_subtle",),                         30_000, ("r2", "dreamer")),
-    "metaworld":    (("mw_reach", "mw_button-press-topdown"),     30_000, ("r2", "dreamer")),
-    "augmentation": (("walker_stand",),                           30_000, ("r2", "dreamerpro", "dreamerpro-noaug")),
-    "batch":        (("walker_stand",),                           30_000, ("b16", "b8")),
+    "dmc":          (("walker_stand", "reacher_easy"),            20_000, ("r2", "dreamer")),
+    "subtle":       (("reacher_subtle",),                         20_000, ("r2", "dreamer")),
+    "metaworld":    (("mw_reach", "mw_button-press-topdown"),     20_000, ("r2", "dreamer")),
+    "augmentation": (("walker_stand",),                           20_000, ("r2", "dreamerpro", "dreamerpro-noaug")),
+    "batch":        (("walker_stand",),                           20_000, ("b16", "b8")),
     "saliency":     (("reacher_subtle",),                         None,   ("r2", "dreamer")),  # subtle's runs
     "speed":        (("walker_walk",),                            None,   ("r2", "dreamer", "dreamerpro")),
-    "distracting":  (("dcs_walker_stand",),                       30_000, ("r2", "dreamer", "r2-shift")),
+    "distracting":  (("dcs_walker_stand",),                       20_000, ("r2", "dreamer", "r2-shift")),
     "atari100k":    (("atari_boxing", "atari_breakout"),          40_000, ("r2",)),
 }
 # train.py's CPU recipe (the small model, CPU-friendly numbers), evaluated as the paper does every 10k
