@@ -24,7 +24,8 @@ def check_observation(obs, env, first):
     for key, (shape, dtype) in env.obs_space.items():
         assert obs[key].shape == shape and obs[key].dtype == dtype, key
     assert isinstance(obs["reward"], np.float32) and np.isfinite(obs["reward"])
-    assert set(env.flags) == set(obs) - set(env.obs_space) - {"reward"}
+    assert set(env.flags) | set(env.log_keys) == set(obs) - set(env.obs_space) - {"reward"}
+    assert all(isinstance(obs[key], np.float32) for key in env.log_keys)
     for flag in env.flags:
         assert isinstance(obs[flag], (bool, np.bool_)), flag
     assert bool(obs["is_first"]) == first
@@ -40,7 +41,9 @@ def run_random(task, steps=3, seed=0, **kwargs):
         check_observation(obs, env, first=True)
         rng = np.random.default_rng(seed)
         for _ in range(steps):
-            obs = env.step(rng.uniform(-1, 1, env.action_dim))
+            action = (np.eye(env.action_dim)[rng.integers(env.action_dim)] if env.discrete
+                      else rng.uniform(-1, 1, env.action_dim))
+            obs = env.step(action)
             check_observation(obs, env, first=False)
         return obs
     finally:
@@ -51,10 +54,12 @@ def run_random(task, steps=3, seed=0, **kwargs):
 
 
 def test_task_lists_have_the_papers_counts():
-    """TASKS holds the paper's 20 + 5 + 50 tasks (§4, + the Distracting Control Suite's 20 and
-    synthetic); list_tasks prints them all."""
+    """TASKS holds the paper's 20 + 5 + 50 tasks (§4), the Distracting Control Suite's 20, the
+    official code's discrete suites (Atari 100k's 26 games, Crafter, Memory Maze's 4 mazes) and the
+    two synthetic tasks; list_tasks prints them all."""
     assert {k: len(v) for k, v in envs.TASKS.items()} == {
-        "dmc": 20, "dmc_subtle": 5, "metaworld": 50, "distracting": 20, "synthetic": 1}
+        "dmc": 20, "dmc_subtle": 5, "metaworld": 50, "distracting": 20, "atari": 26, "crafter": 1,
+        "memorymaze": 4, "synthetic": 2}
     listing = envs.list_tasks()
     assert all(name in listing for names in envs.TASKS.values() for name in names)
 
@@ -100,7 +105,7 @@ def test_bad_arguments_give_clear_errors():
 @pytest.mark.parametrize("task, obs", [("walker_walk", "pixels"), ("walker_walk", "state"),
                                        ("quadruped_run", "pixels"), ("reacher_subtle", "pixels"),
                                        ("mw_reach", "pixels"), ("mw_reach", "state"),
-                                       ("synthetic_dot", "pixels")])
+                                       ("synthetic_dot", "pixels"), ("synthetic_dot_discrete", "pixels")])
 def test_representative_task_per_suite(task, obs):
     """One task per suite constructs, resets and steps with the documented obs format."""
     obs_dict = run_random(task, obs=obs)
