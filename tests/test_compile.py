@@ -40,6 +40,7 @@ def run_updates(agent, samples):
     return out
 
 
+@pytest.mark.slow  # compiling the update takes minutes on a CPU; torch.compile is on by default only on CUDA
 def test_compiled_agent_matches_eager_for_three_updates_and_acting(monkeypatch):
     """Losses of three updates within 1e-3 relative (fused kernels reorder float32 sums: the
     first update agrees to ~1e-6, and the weights the next updates start from differ by the
