@@ -242,3 +242,26 @@ def test_smoke_plot_of_a_real_tiny_run(tmp_path):
     result = run_plot(tmp_path / "runs", "--out", tmp_path / "r2.png", "--metric", "train/loss/r2")
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "r2.png").stat().st_size > 0
+
+
+def test_crafter_runs_get_their_crafter_score_from_the_training_episodes(tmp_path):
+    """The score over all training episodes' final achievement counts: with two achievements
+    unlocked in 1 of 2 episodes and in both, and the other 20 never, S = exp((ln 51 + ln 101)/22) − 1."""
+    import json
+    import math
+    from suites import crafter
+    folder = tmp_path / "crafter"
+    make_run(folder, "crafter_reward", {0: 0.0, 1000: 1.0})
+    with open(folder / "metrics.jsonl", "a") as file:
+        for index, (wood, sapling) in enumerate([(1, 2), (0, 1)]):
+            counts = {f"episode/{key}": 0.0 for key in crafter.LOG_KEYS}
+            counts["episode/log_achievement_collect_wood"] = float(wood)
+            counts["episode/log_achievement_collect_sapling"] = float(sapling)
+            file.write(json.dumps({"step": 500 * (index + 1), "episode/return": 1.0, **counts}) + "\n")
+    (line,) = plot.crafter_lines(plot.load_runs([folder]))
+    expected = math.exp((math.log(51) + math.log(101)) / 22) - 1
+    assert f"{expected:.2f} % over 2 training episodes (22 achievements)" in line
+    # and the command line prints it:
+    result = run_plot(folder, "--out", tmp_path / "c.png", "--reference", "none")
+    assert result.returncode == 0, result.stderr
+    assert "Crafter score of" in result.stdout

@@ -31,6 +31,11 @@ default evaluation metric of DMC tasks has a reference. The published curves are
 training-episode returns of each method's own setup against environment frames of the DMC
 budget: a band to read a run against, not a curve to match point for point.
 
+**Crafter** runs (``crafter_*``) also get their Crafter score (Hafner, 2021) printed: the
+geometric mean over the 22 achievements of 1 + each achievement's success rate in percent, less 1
+(``suites.crafter.crafter_score``), the success rates over all of a run's training episodes
+(``episode/log_achievement_*``, the counts at each episode's end), as the Crafter paper reports it.
+
 **The table** (stdout): per panel and agent, the final score — for each seed the mean of its
 evaluations in the last 50,000 frames of the group's curve, i.e. at frames in (L − 50k, L]
 where L is the group's last frame, then the mean over the seeds that have a point there (and
@@ -410,6 +415,27 @@ def table(panels: dict, references: dict, methods: tuple, window: int = FINAL_WI
 
 
 # ------------------------------------------------------------------------------------ main
+def crafter_lines(runs: list) -> list:
+    """One line per Crafter run: its Crafter score over all its training episodes (the 22
+    achievements' success rates from ``episode/log_achievement_*``)."""
+    from suites import crafter
+    lines = []
+    for run in runs:
+        if not run.task.startswith("crafter_"):
+            continue
+        episodes = [{key[len("episode/"):]: value for key, value in record.items()
+                     if key.startswith("episode/log_achievement_")} for record in run.records]
+        episodes = [episode for episode in episodes if episode]
+        if not episodes:
+            lines.append(f"Crafter score of {run.path}: no training episode with achievements yet")
+            continue
+        keys = [key for key in crafter.LOG_KEYS if all(key in episode for episode in episodes)]
+        score = crafter.crafter_score(crafter.success_rates(episodes, keys))
+        lines.append(f"Crafter score of {run.path}: {score:.2f} % over {len(episodes)} training episodes "
+                     f"({len(keys)} achievements)")
+    return lines
+
+
 def parse_args(argv=None):
     parser = _common.ArgumentParser(
         prog="python tools/plot.py",
@@ -462,6 +488,8 @@ def main(argv=None) -> int:
     references = read_reference() if methods else {}
     plot(panels, references, methods, out, columns=args.columns, dpi=args.dpi, xlim=args.xlim)
     print(table(panels, references, methods))
+    for line in crafter_lines(runs):
+        print(line)
     print(f"wrote {out} ({len(panels)} panel(s), {len(runs)} run(s))", file=sys.stderr)
     return 0
 
