@@ -284,3 +284,19 @@ def test_evaluation_envs_waste_no_episode_where_a_count_allows():
             assert rounds <= -(-episodes // low)
             if any(episodes % k == 0 for k in range(low, min(episodes, 2 * envs) + 1)):
                 assert n * rounds == episodes, (episodes, envs, n)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task, suite", [("atari_pong", "atari"), ("crafter_reward", "crafter"),
+                                         ("memorymaze_9x9", "memory_maze")])
+def test_dry_run_of_each_discrete_suite(task, suite):
+    """Each optional discrete-action suite builds, renders and updates (skipped without its extra);
+    its benchmark protocol is printed."""
+    import importlib
+    missing = importlib.import_module(f"suites.{suite}").missing_extra()
+    if missing:
+        pytest.skip(missing)
+    result = run_cli("--task", task, "--size", "debug", "--dry-run", "--batch-size", "4", "--batch-length", "8")
+    assert result.returncode == 0, result.stderr
+    assert f"benchmark protocol of {task}: " in result.stderr
+    assert "rendered one observation: image (64, 64, 3) uint8" in result.stderr and "update time" in result.stderr
