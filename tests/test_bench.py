@@ -10,6 +10,7 @@ import fast
 from tools import bench
 
 
+@pytest.mark.slow  # eight timed updates incl. bf16 (slow on CPUs without bf16 units) and the matmul peak
 def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
     out = tmp_path / "bench.json"
     threads = torch.get_num_threads()
