@@ -362,8 +362,9 @@ def main(cfg: Config) -> dict:
     if device.type == "cpu" and cfg.fast and cfg.keep_freed_memory:
         keep_freed_memory()
     seed_everything(cfg.seed)
-    if suite_settings(cfg.task):  # shown, since they differ from the DMC defaults of --help
-        print(f"benchmark protocol of {cfg.task}: " + ", ".join(f"{k} {v}" for k, v in suite_settings(cfg.task).items())
+    protocol = suite_settings(cfg.task)
+    if protocol:  # shown, since they differ from the DMC defaults of --help
+        print(f"benchmark protocol of {cfg.task}: " + ", ".join(f"{k} {v}" for k, v in protocol.items())
               + " (a --recipe and explicit flags override it)", file=sys.stderr)
     if cfg.dry_run:
         return dry_run(cfg, build_agent)
