@@ -12,5 +12,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-# Two intra-op threads: the unit tests are small, and more threads only add contention.
-torch.set_num_threads(min(2, torch.get_num_threads()))
+# The default run spreads the tests over one pytest-xdist worker per core (pytest.ini's ``-n auto``):
+# each worker, and each train.py it starts, gets the cores divided among the workers (at most two:
+# the unit tests are small and more threads only add contention). Two workers that each let torch
+# use both cores of a 2-core machine would make OpenMP's threads busy-wait on each other.
+WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+THREADS = max(1, min(2, (os.cpu_count() or 1) // WORKERS))
+os.environ["OMP_NUM_THREADS"] = str(THREADS)  # inherited by the subprocesses the tests start
+torch.set_num_threads(THREADS)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The end-to-end learning tests (minutes each) first: pytest-xdist hands out the first tests
+    one per worker in turn, so they run side by side from the start instead of one after the
+    other at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("learning") is None)

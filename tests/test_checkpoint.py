@@ -41,7 +41,8 @@ def test_truncate_and_fsync_file(tmp_path):
     assert path.read_text() == '{"step": 0}\n'
 
 
-@pytest.mark.parametrize("content", [os.urandom(3000), b"", b"PK\x03\x04 not a zip"])
+@pytest.mark.parametrize("content", [np.random.default_rng(0).bytes(3000), b"", b"PK\x03\x04 not a zip"],
+                         ids=["random", "empty", "zip-magic"])
 def test_load_refuses_bytes_that_are_not_a_checkpoint(tmp_path, content):
     path = tmp_path / "checkpoint.pt"
     path.write_bytes(content)

@@ -160,6 +160,7 @@ def random_policy_return(episodes=20, seed=123, task="synthetic_dot"):
     return float(np.mean(total))
 
 
+@pytest.mark.learning
 def test_end_to_end_learning_beats_random_policy(tmp_path):
     """The debug agent learns to steer the dot to the centre from pixels within a few minutes.
 
@@ -176,6 +177,7 @@ def test_end_to_end_learning_beats_random_policy(tmp_path):
     assert result["eval/return"] > random_return + 20, (random_return, result)
 
 
+@pytest.mark.learning
 def test_end_to_end_learning_with_discrete_actions(tmp_path):
     """The discrete-action agent (one-hot policy, 1 % unimix, straight-through samples, greedy
     argmax in evaluation) learns synthetic_dot_discrete from pixels: five moves (stay, right,
