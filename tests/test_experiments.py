@@ -38,6 +38,12 @@ def cpu_runs(name):
     return 1 if name == "speed" else len(tasks) * len(arms) * len(experiments.CPU_SEEDS)
 
 
+def earlier_or_same(name):
+    """The experiments listed up to ``name`` in EXPERIMENTS (where its shared runs may lie)."""
+    names = list(experiments.EXPERIMENTS)
+    return names[:names.index(name) + 1]
+
+
 def make_run(folder: Path, task: str, rep_loss: str, returns: dict, key: str = "eval/return", **config):
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps({"task": task, "obs": "pixels", "rep_loss": rep_loss, **config}))
@@ -77,13 +83,14 @@ def test_dry_run_at_the_paper_scale_lists_the_paper_grid(name, capsys, tmp_path)
         if name != "atari100k":  # Atari 100k: its own frames, its suite's 100 evaluation episodes
             assert protocol == " --steps 1010000 --eval-every 10000 --eval-episodes 10 "
         assert {int(line[line.index("--seed") + 1]) for line in words} == set(experiments.PAPER_SEEDS)
+        arms = set()
         for line in words:
-            arm_folder = Path(line[line.index("--logdir") + 1]).relative_to(root / "paper" / name)
-            arm, task, seed = arm_folder.parts
+            owner, arm, task, seed = Path(line[line.index("--logdir") + 1]).relative_to(root / "paper").parts
+            assert owner in earlier_or_same(name)  # a shared run lies in the first experiment that has it
             assert task == line[line.index("--task") + 1] and seed == "seed" + line[line.index("--seed") + 1]
             assert shlex.join(experiments.ARMS[arm][1]) in shlex.join(line)  # the arm's own flags
-        arms = {Path(line[line.index("--logdir") + 1]).relative_to(root / "paper" / name).parts[0] for line in words}
-        assert arms == set(experiment.arms)
+            arms |= {arm} if owner == name else set()
+        assert arms <= set(experiment.arms)
     elif name == "saliency":
         assert all(line[:2] == ["python", "tools/saliency.py"] for line in words)
         assert {Path(line[2]).relative_to(root / "paper" / "subtle").parts[1] for line in words} == {"reacher_subtle"}
@@ -111,7 +118,9 @@ def test_dry_run_at_the_cpu_scale_lists_the_table_and_prints_what_differs(name, 
         words = [shlex.split(line) for line in lines]
         assert {line[line.index("--task") + 1] for line in words} == set(tasks)
         assert {int(line[line.index("--seed") + 1]) for line in words} == set(experiments.CPU_SEEDS)
-        assert {Path(line[line.index("--logdir") + 1]).parts[-3] for line in words} == set(arms)
+        folders = [Path(line[line.index("--logdir") + 1]).relative_to(root / "cpu").parts for line in words]
+        assert all(owner in earlier_or_same(name) for owner, *_ in folders)
+        assert {arm for owner, arm, *_ in folders if owner == name} <= set(arms)
     if name == "speed":
         assert " --size small " in lines[0] and "bench.py --size small" in err
 
@@ -128,6 +137,38 @@ def test_augmentation_and_batch_arms_carry_their_flags(capsys, tmp_path):
     assert len(lines) == 4 * 2
     code, lines, _ = run(capsys, "batch", "--scale", "cpu", "--dry", "--root", tmp_path, "--seeds", "100")
     assert sorted(line.split(" --rep-loss ")[1] for line in lines) == ["r2 --batch-size 16", "r2 --batch-size 8"]
+
+
+def test_a_run_that_an_earlier_experiment_trains_is_shared_not_trained_twice(capsys, tmp_path):
+    """augmentation's and batch's R2-Dreamer runs on walker_stand are dmc's (the same train.py
+    configuration, folder aside), so dry runs name dmc's folders; DreamerPro and B = 8 keep their
+    own; a run of a shared folder is read by the later experiment's report."""
+    root = tmp_path / "runs"
+    dmc = {seed: experiments.run_folder(str(root), "cpu", "dmc", "r2", "walker_stand", seed)
+           for seed in experiments.CPU_SEEDS}
+    for name, arm, own in (("augmentation", "r2", "dreamerpro"), ("batch", "b16", "b8")):
+        code, lines, err = run(capsys, name, "--scale", "cpu", "--dry", "--root", root)
+        assert code == 0, err
+        for seed, folder in dmc.items():
+            assert f"shared {folder}: the same run as {name}'s {arm} on walker_stand, seed {seed}" in err
+            assert sum(f"--logdir {folder} " in line for line in lines) == 1
+        assert not any(f"/{name}/{arm}/" in line for line in lines)
+        assert sum(f"/{name}/{own}/walker_stand/" in line for line in lines) == 3
+        grid = experiments.make_grid(name, "cpu")
+        shared = {job.seed: job for job_arm, job in experiments.train_jobs(grid, str(root), []) if job_arm == arm}
+        theirs = {job.seed: job for job_arm, job in experiments.own_jobs(experiments.make_grid("dmc", "cpu"), str(root),
+                                                                         []) if job_arm == "r2" and
+                  job.task == "walker_stand"}
+        assert {seed: job.config for seed, job in shared.items()} == {seed: job.config for seed, job in theirs.items()}
+    # another experiment's own settings make another run: distracting's R2-Dreamer is not dmc's
+    assert experiments.run_key({"task": "a", "logdir": "x"}) == experiments.run_key({"logdir": "y", "task": "a"})
+    assert experiments.run_key({"task": "a", "seed": 0}) != experiments.run_key({"task": "a", "seed": 100})
+    make_run(Path(dmc[0]), "walker_stand", "r2", {0: 0.0, experiments.CPU["augmentation"][1]: 600.0})
+    code, lines, err = run(capsys, "report", "augmentation", "--scale", "cpu", "--root", root, "--reps", "50")
+    assert code == 0, err
+    text = "\n".join(lines)
+    assert "| walker_stand | 600 [600, 600] (1/3) | — (0/3) | — (0/3) |" in text
+    assert f"r2's runs in {Path(dmc[0]).parent.parent}/TASK/seedS (the same runs as there)" in text
 
 
 @pytest.mark.skipif(DISTRACTING_MISSING is not None, reason=DISTRACTING_MISSING or "")
@@ -344,7 +385,8 @@ def test_report_shows_the_collapse_monitor_of_each_arm(capsys, tmp_path):
     ranks = {"r2": ([9, 8, 7, 6, 5], [1, 2, 3, 4, 5]), "dreamerpro-noaug": ([5, 4, 3, 2, 1], [9, 9, 9, 1, 2])}
     for arm, per_seed in ranks.items():
         for seed, values in zip(experiments.CPU_SEEDS, per_seed):
-            folder = Path(experiments.run_folder(str(tmp_path), "cpu", "augmentation", arm, task, seed))
+            owner = "dmc" if arm == "r2" else "augmentation"  # augmentation's R2-Dreamer runs are dmc's
+            folder = Path(experiments.run_folder(str(tmp_path), "cpu", owner, arm, task, seed))
             make_run(folder, task, experiments.arm_settings(arm)["rep_loss"], {0: 0.0, frames: 500.0})
             with open(folder / "metrics.jsonl", "a") as file:
                 for index, value in enumerate(values):

@@ -27,8 +27,10 @@ preemption; run the same command again after anything went wrong). Run folders:
 
     ROOT/SCALE/EXPERIMENT/ARM/TASK/seedS        e.g. runs/experiments/paper/dmc/r2/walker_walk/seed0
 
-with ROOT ``runs/experiments`` (``--root``), so two scales, experiments or arms never share a
-folder. Saliency pictures go to ``ROOT/SCALE/saliency/ARM/TASK/seedS.png``, the benchmark to
+with ROOT ``runs/experiments`` (``--root``). A run that an experiment listed earlier in
+``EXPERIMENTS`` also trains (the same train.py configuration: task, seed, frames, every setting) is
+that experiment's run and folder, trained once and read by both reports: augmentation's and
+batch's R2-Dreamer runs on DMC tasks are dmc's (``shared FOLDER`` on stderr says which). Saliency pictures go to ``ROOT/SCALE/saliency/ARM/TASK/seedS.png``, the benchmark to
 ``ROOT/SCALE/speed/bench.json``, submitit's logs to ``ROOT/SCALE/EXPERIMENT/submitit``.
 
 **Scales.** ``--scale paper`` is the paper's protocol (§4): every task of the experiment,
@@ -275,16 +277,54 @@ class ToolJob:
         return Path(self.logdir).is_file()
 
 
-def train_jobs(grid: Grid, root: str, extra: list) -> list:
-    """[(arm, sweep.Job)]: every run checked by train.py's parser and config checks through
-    ``sweep.make_jobs``."""
+def own_jobs(grid: Grid, root: str, extra: list, check_folders: bool = True) -> list:
+    """[(arm, sweep.Job)] in the grid's own folders: every run checked by train.py's parser and
+    config checks through ``sweep.make_jobs`` (and its folder, with ``check_folders``)."""
     jobs = []
     for arm in grid.arms:
         flags = train_flags(grid.scale, arm, grid.frames, [*grid.experiment.flags, *extra], grid.experiment.paper_flags)
         arm_root = os.path.join(experiment_folder(root, grid.scale, grid.name), arm)
         for job in sweep.make_jobs(",".join(grid.tasks), ",".join(map(str, grid.seeds)), flags, arm_root, None,
-                                   layout=("{task}", "seed{seed}")):
+                                   layout=("{task}", "seed{seed}"), check_folders=check_folders):
             jobs.append((arm, job))
+    return jobs
+
+
+def run_key(config: dict) -> str:
+    """What makes two runs the same run: the whole train.py configuration but its folder."""
+    return json.dumps({name: value for name, value in config.items() if name != "logdir"}, sort_keys=True)
+
+
+def earlier_runs(grid: Grid, root: str, extra: list, check_folders: bool = True) -> dict:
+    """{run_key: (experiment, folder)} of the runs on the grid's tasks that an experiment listed
+    before the grid's in ``EXPERIMENTS`` trains at the same scale (the first one that does)."""
+    owners = {}
+    for name, experiment in EXPERIMENTS.items():
+        if name == grid.name:
+            break
+        if experiment.kind != "train":
+            continue
+        other = make_grid(name, grid.scale)
+        other.tasks = [task for task in other.tasks if task in grid.tasks]
+        if other.tasks:
+            for _, job in own_jobs(other, root, extra, check_folders):
+                owners.setdefault(run_key(job.config), (name, job.logdir))
+    return owners
+
+
+def train_jobs(grid: Grid, root: str, extra: list, check_folders: bool = True) -> list:
+    """[(arm, sweep.Job)] of the grid. A run that an earlier experiment also trains (the same
+    configuration: task, seed, frames and every setting) is that experiment's run, in its folder:
+    augmentation's and batch's R2-Dreamer runs on DMC tasks are dmc's, so each is trained once."""
+    owners = earlier_runs(grid, root, extra, check_folders)
+    jobs = []
+    for arm, job in own_jobs(grid, root, extra, check_folders):
+        owner = owners.get(run_key(job.config))
+        if owner:
+            logdir = owner[1]
+            args = [logdir if previous == "--logdir" else value for previous, value in zip(["", *job.args], job.args)]
+            job = dataclasses.replace(job, logdir=logdir, args=args, config={**job.config, "logdir": logdir})
+        jobs.append((arm, job))
     return jobs
 
 
@@ -378,6 +418,11 @@ def launch(args, extra: list) -> int:
         print_lines(f"{grid.name} at the paper's scale ({protocol}, seeds {','.join(map(str, PAPER_SEEDS))}, "
                     f"train.py {shlex.join(grid.experiment.paper_flags)})", notes or ["as the paper"])
     jobs = [job for _, job in pairs]
+    own = Path(experiment_folder(args.root, grid.scale, grid.name))
+    for arm, job in pairs:
+        if kind == "train" and own not in Path(job.logdir).parents:
+            print(f"shared {job.logdir}: the same run as {grid.name}'s {arm} on {job.task}, seed {job.seed}",
+                  file=sys.stderr)
     if kind == "train":
         todo, done = sweep.split_finished(jobs)
     else:
@@ -460,28 +505,25 @@ def arm_settings(arm: str) -> dict:
 def read_results(grid: Grid, root: str, last: int) -> tuple:
     """([RunResult] of the grid's run folders that exist, count of the grid's runs)."""
     from tools import plot
-    results, expected = [], 0
-    for arm in grid.arms:
-        for task in grid.tasks:
-            for seed in grid.seeds:
-                expected += 1
-                path = Path(run_folder(root, grid.scale, grid.name, arm, task, seed))
-                if not _common.is_run(path):
-                    continue
-                config = _common.read_config(path)
-                wrong = {name: value for name, value in {"task": task, **arm_settings(arm)}.items()
-                         if name in config and str(config[name]) != value}
-                if wrong:
-                    _common.warn(f"{path}: trained with " + ", ".join(f"{name}={config[name]}" for name in wrong)
-                                 + f", not the arm {arm}'s " + ", ".join(f"{n}={v}" for n, v in wrong.items())
-                                 + ": left out")
-                    continue
-                records = _common.read_metrics(path)
-                points = plot.seed_points(records, aggregate.score_key(task))
-                monitors = {key: plot.seed_points(records, key) for key in MONITORS}
-                results.append(RunResult(arm, task, seed, path, points, aggregate.final_score(points, grid.frames, last),
-                                         {key: values for key, values in monitors.items() if values}))
-    return results, expected
+    results, jobs = [], train_jobs(grid, root, [], check_folders=False)  # a foreign run: warned and left out
+    for arm, job in jobs:
+        task, seed, path = job.task, job.seed, Path(job.logdir)
+        if not _common.is_run(path):
+            continue
+        config = _common.read_config(path)
+        wrong = {name: value for name, value in {"task": task, **arm_settings(arm)}.items()
+                 if name in config and str(config[name]) != value}
+        if wrong:
+            _common.warn(f"{path}: trained with " + ", ".join(f"{name}={config[name]}" for name in wrong)
+                         + f", not the arm {arm}'s " + ", ".join(f"{n}={v}" for n, v in wrong.items())
+                         + ": left out")
+            continue
+        records = _common.read_metrics(path)
+        points = plot.seed_points(records, aggregate.score_key(task))
+        monitors = {key: plot.seed_points(records, key) for key in MONITORS}
+        results.append(RunResult(arm, task, seed, path, points, aggregate.final_score(points, grid.frames, last),
+                                 {key: values for key, values in monitors.items() if values}))
+    return results, len(jobs)
 
 
 def suites_of(tasks: list) -> dict:
@@ -514,7 +556,7 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
     lines = [f"# {e.name} at the {grid.scale} scale", "",
              f"The paper's claim ({'§' + e.section.lstrip('§') if e.section.startswith('§') else 'its ' + e.section}): "
              f"{e.claim}.", "",
-             f"Runs: {folder}/ARM/TASK/seedS; {len(grid.arms)} arms × {len(grid.tasks)} tasks × {len(grid.seeds)} "
+             f"Runs: {folder}/ARM/TASK/seedS{shared_text(results, folder)}; {len(grid.arms)} arms × {len(grid.tasks)} tasks × {len(grid.seeds)} "
              f"seeds = {expected} runs, {len(results)} started, "
              f"{sum(result.final is not None for result in results)} finished "
              f"(an evaluation at ≥ {grid.frames:,} frames). Final score of a run: the mean of its last {args.last} "
@@ -578,6 +620,15 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
         aggregate.save(aggregate.monitor_figure(monitor_panels, labels, args.columns), monitor)
         lines += [f"![the collapse monitor over training: mean over seeds and min–max band]({monitor.name})", ""]
     return "\n".join(lines)
+
+
+def shared_text(results: list, folder: str) -> str:
+    """", the runs of ARM in FOLDER/TASK/seedS (shared)" for arms whose runs an earlier experiment has."""
+    shared = {}
+    for result in results:
+        if Path(folder) not in result.path.parents:
+            shared.setdefault(result.arm, result.path.parent.parent)
+    return "".join(f", {arm}'s runs in {path}/TASK/seedS (the same runs as there)" for arm, path in shared.items())
 
 
 def final_monitor(points: dict) -> float:

@@ -247,13 +247,14 @@ def check_train_flags(flags: list) -> None:
 
 
 def make_jobs(tasks_text: str, seeds_text: str, flags: list, root: str, suite: str | None,
-              layout: tuple = ("{suite}", "{task}", "seed{seed}")) -> list:
+              layout: tuple = ("{suite}", "{task}", "seed{seed}"), check_folders: bool = True) -> list:
     """The sweep's jobs, each checked by train.py's own parser and config checks (bad flags,
     unknown tasks and impossible values are errors here, before anything is submitted).
 
     ``layout``: the run folder's parts below ``root`` (``{suite}``, ``{task}`` and ``{seed}``
     filled in; the sweep's own ROOT/SUITE/T/seedS by default). train.py's parser runs once per
-    task: the seeds of a task differ in ``seed`` and ``logdir`` only, set in its Config directly."""
+    task: the seeds of a task differ in ``seed`` and ``logdir`` only, set in its Config directly.
+    ``check_folders``: refuse folders that hold a run of another configuration (``check_existing``)."""
     check_train_flags(flags)
     envs = _common.import_envs_quietly()
     train = import_train()
@@ -275,7 +276,8 @@ def make_jobs(tasks_text: str, seeds_text: str, flags: list, root: str, suite: s
             args = ["--task", task, "--seed", str(seed), "--logdir", logdir]
             config = dataclasses.asdict(dataclasses.replace(cfg, seed=seed, logdir=logdir))
             jobs.append(Job(task, seed, logdir, args + flags, config))
-    check_existing(jobs, train)
+    if check_folders:
+        check_existing(jobs, train)
     return jobs
 
 
