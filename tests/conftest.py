@@ -23,7 +23,7 @@ torch.set_num_threads(THREADS)
 
 
 def pytest_collection_modifyitems(config, items):
-    """The end-to-end learning tests (minutes each) first: pytest-xdist hands out the first tests
-    one per worker in turn, so they run side by side from the start instead of one after the
-    other at the end."""
+    """The end-to-end learning tests (minutes each) first. pytest.ini's ``--dist loadgroup`` hands
+    each worker one test at a time in this order (``--dist load`` would send the first worker a
+    chunk holding both), so they run side by side from the start, not one after the other."""
     items.sort(key=lambda item: item.get_closest_marker("learning") is None)

@@ -65,7 +65,7 @@ def test_bench_bad_input_is_one_error_line_before_any_work(argv, message, capsys
 
 def test_bench_thread_counts_profile_and_fast_skip_name_the_rows_and_table_the_ops(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(bench, "matmul_peak", lambda *args, **kwargs: 1.0)  # the smoke test above measures it
-    threads = torch.get_num_threads()
+    threads, fast_before = torch.get_num_threads(), (fast.is_enabled(), fast._skipped)
     result = bench.main(["--size", "debug", "--reps", "1", "--warmup", "0", "--batch-size", "4", "--batch-length", "8",
                          "--precisions", "fp32", "--rep-losses", "r2", "--forms", "fast", "--thread-counts", "1",
                          "--profile", "4", "--fast-skip", "RSSM.core,Linear.forward", "--no-env",
@@ -73,7 +73,7 @@ def test_bench_thread_counts_profile_and_fast_skip_name_the_rows_and_table_the_o
     torch.set_num_threads(threads)
     assert list(result["updates"]) == ["r2/fp32/fast@1t", "r2/fp32/partial@1t"]
     assert result["speedup_fast_over_partial/r2/fp32@1t/cpu_median_s"] > 0
-    assert not fast.is_enabled()
+    assert (fast.is_enabled(), fast._skipped) == fast_before  # the process's fast forms as before
     profile = result["updates"]["r2/fp32/fast@1t"]["profile"]
     assert len(profile["by_op"]) == 4 and len(profile["by_op_shape"]) == 4
     seconds = [row[2] for row in profile["by_op"]]
