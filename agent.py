@@ -133,13 +133,14 @@ class Agent(nn.Module):
 
         slow_before = self.behavior.update_slow_critic(int(self.updates))  # before the losses (official order)
         if dreamerpro is not None:
-            dreamerpro.update_ema_(self.world_model.encoder)  # the EMA targets move before the losses
+            ema_before = dreamerpro.update_ema_(self.world_model.encoder)  # the EMA targets move before the losses
         with self._autocast(device):
             wm_losses, wm_metrics, post = self.world_model.loss(batch, stoch0, deter0)
             # sg: imagination starts from the posteriors as constants (no gradient through them).
             start_stoch = post["stoch"].detach().reshape(-1, *post["stoch"].shape[2:])  # (N, S, K)
             start_deter = post["deter"].detach().reshape(-1, post["deter"].shape[-1])  # (N, D)
             traj = self.behavior.imagine(self.world_model, start_stoch, start_deter)
+            norm_before = [stat.clone() for stat in self.behavior.ret_norm.buffers()]
             scale = self.behavior.ret_norm.update(traj["ret"])
             ac_losses, ac_metrics = self.behavior.loss(traj, scale, post["feat"], batch)
         losses = {**wm_losses, **ac_losses}
@@ -159,8 +160,12 @@ class Agent(nn.Module):
                 group["lr"] = warmup_lr(int(self.updates), self.lr, self.warmup)
             self.optimizer.step()
             self.updates += 1
-        else:  # a NaN/Inf loss or gradient never reaches the weights, nor moves the slow critic
+        else:  # a NaN/Inf loss or gradient never reaches the weights: the update leaves no trace but the count
             self.behavior.restore_slow_critic(slow_before)
+            for stat, old in zip(self.behavior.ret_norm.buffers(), norm_before):  # the return scale's EMAs
+                stat.copy_(old)
+            if dreamerpro is not None:
+                dreamerpro.restore_ema_(ema_before)
             self.skipped += 1
         self.optimizer.zero_grad(set_to_none=True)
 

@@ -221,20 +221,34 @@ class DreamerProHead(nn.Module):
         doubled["image"] = random_shift(doubled["image"], self.shift, generator)
         return doubled
 
+    def _moved_by_update(self) -> list:
+        """The tensors ``update_ema_`` changes in place."""
+        return [self.prototypes, *self.ema_encoder.parameters(), *self.ema_obs_proj.parameters(), self.ema_updates]
+
     @torch.no_grad()
-    def update_ema_(self, encoder: nn.Module) -> None:
+    def update_ema_(self, encoder: nn.Module) -> list:
         r"""Once per update, before the losses: renormalise the prototypes to unit length and move
         the EMA copies towards the online encoder and projection,
 
             c_k ← c_k / ‖c_k‖,   θ̄ ← m θ + (1 − m) θ̄,   m = 1 at the first call, else 0.05,
 
-        then count the update. (No host synchronisation: m is chosen on the device.)
+        then count the update. (No host synchronisation: m is chosen on the device.) Returns what
+        it changed, as it was before, for ``restore_ema_`` (an update the NaN guard skips).
         """
+        before = [tensor.clone() for tensor in self._moved_by_update()]
         self.prototypes.copy_(F.normalize(self.prototypes, dim=-1))
         mix = torch.where(self.ema_updates == 0, 1.0, self.ema_fraction).to(self.prototypes.dtype)
         ema_update_(self.ema_encoder, encoder, mix)
         ema_update_(self.ema_obs_proj, self.obs_proj, mix)
         self.ema_updates += 1
+        return before
+
+    @torch.no_grad()
+    def restore_ema_(self, before: list) -> None:
+        """Undo ``update_ema_`` (``before``: what it returned): a skipped update leaves the
+        prototypes, the EMA copies and their update count as they were."""
+        for tensor, old in zip(self._moved_by_update(), before, strict=True):
+            tensor.copy_(old)
 
     @torch.no_grad()
     def zero_frozen_prototype_grad_(self) -> None:

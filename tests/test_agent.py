@@ -143,6 +143,33 @@ def test_nan_gradient_skips_the_step():
     assert all(torch.equal(b, p) for b, p in zip(before, agent.trained))
 
 
+@pytest.mark.parametrize("rep_loss", ["r2", "dreamerpro"])
+def test_a_skipped_update_leaves_every_state_but_the_skip_count(rep_loss):
+    """After a clean update, an update with a NaN reward changes nothing but ``skipped``: not the
+    weights, the slow critic, the return scale, the optimiser's moments, nor DreamerPro's
+    prototypes, EMA encoder and projection and their update count (which move before the losses)."""
+    torch.manual_seed(0)
+    agent = Agent(OBS, A, model={**DEBUG, "rep_loss": rep_loss})
+    replay = random_replay(agent)
+    agent.update(replay.sample(B, T))
+    agent.update(replay.sample(B, T))  # DreamerPro's EMA: m = 1 at the first update, 0.05 after
+    before = {name: value.clone() for name, value in agent.state_dict().items()}
+    clone = lambda value: value.clone() if torch.is_tensor(value) else value  # noqa: E731
+    optimizer_before = {key: {k: clone(v) for k, v in state.items()} for key, state in agent.optimizer.state.items()}
+    sample = replay.sample(B, T)
+    sample["reward"] = sample["reward"].clone()
+    sample["reward"][0, 2] = float("nan")
+    metrics, _, _ = agent.update(sample)
+    assert metrics["opt/finite"] == 0.0
+    after = agent.state_dict()
+    changed = [name for name in before if not torch.equal(before[name], after[name])]
+    assert changed == ["skipped"], changed
+    if rep_loss == "dreamerpro":
+        assert any("ema_encoder" in name for name in before) and int(after["world_model.dreamerpro.ema_updates"]) == 2
+    assert all(torch.equal(torch.as_tensor(value), torch.as_tensor(agent.optimizer.state[key][k]))
+               for key, state in optimizer_before.items() for k, value in state.items())
+
+
 def act_inputs(agent, num=3, seed=2):
     gen = torch.Generator().manual_seed(seed)
     obs = {"image": torch.randint(0, 256, (num, 64, 64, 3), dtype=torch.uint8, generator=gen),
