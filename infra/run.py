@@ -128,13 +128,22 @@ def open_envs(cfg, seed: int, count: int, evaluation: bool = False):
     ``train.evaluate``, whose episode k the Distracting Control Suite distracts alike in every
     evaluation (suites/distracting.py)."""
     import envs
+    kwargs = env_kwargs(cfg, (seed, count, cfg.eval_episodes) if evaluation else None)
+    with env_setup_errors(), IgnoreStopSignals():
+        return envs.VectorEnv(cfg.task, seed, count, **kwargs)
+
+
+def env_kwargs(cfg, evaluation: tuple | None = None) -> dict:
+    """``envs.make_env``'s keyword arguments for the run's task (all but task and seed): the
+    observation, image size, action repeat, rendering and, on the Distracting Control Suite, the
+    run's distraction (``evaluation``: ``suites.distracting.from_config``'s)."""
+    import envs
     kwargs = dict(obs=cfg.obs, size=(cfg.image_size, cfg.image_size), action_repeat=cfg.action_repeat,
                   fast_render=cfg.fast_render)
     if envs.check_task(cfg.task) == "distracting":
         from suites import distracting
-        kwargs["distraction"] = distracting.from_config(cfg, (seed, count, cfg.eval_episodes) if evaluation else None)
-    with env_setup_errors(), IgnoreStopSignals():
-        return envs.VectorEnv(cfg.task, seed, count, **kwargs)
+        kwargs["distraction"] = distracting.from_config(cfg, evaluation)
+    return kwargs
 
 
 def eval_env_count(episodes: int, envs: int) -> int:

@@ -443,3 +443,20 @@ def test_the_picture_tool_draws_every_difficulty_and_times_the_settings(tmp_path
     rows = [line for line in text.splitlines() if line.startswith("| ") and "ms" not in line]
     assert len(rows) == 10 and rows[0].startswith("| plain DMC reacher_easy |")
     assert all(float(cell) > 0 for row in rows for cell in row.strip("|").split("|")[1:])
+
+
+def test_the_tools_make_a_runs_env_with_its_distraction_and_rendering(monkeypatch):
+    """tools/_run (video, saliency) builds the env of a dcs_ run with the run's distraction and
+    fast_render, as train.py's envs (infra.run.env_kwargs), not the suite's defaults."""
+    from tools import _run
+    seen = {}
+    monkeypatch.setattr(envs, "make_env", lambda task, seed, **kwargs: seen.update(task=task, seed=seed, **kwargs))
+    cfg = train.parse_args(["--task", "dcs_walker_stand", "--distraction", "camera", "--distraction-difficulty",
+                            "medium", "--distraction-dynamic", "--fast-render", "--image-size", "32"])
+    _run.make_env(cfg, 7)
+    assert seen["task"] == "dcs_walker_stand" and seen["seed"] == 7 and seen["fast_render"] is True
+    assert seen["size"] == (32, 32) and seen["distraction"] == distracting.from_config(cfg)
+    assert seen["distraction"].types == ("camera",) and seen["distraction"].difficulty == "medium"
+    seen.clear()
+    _run.make_env(train.parse_args(["--task", "walker_stand"]), 0)
+    assert "distraction" not in seen and seen["fast_render"] is False

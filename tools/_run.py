@@ -93,11 +93,12 @@ def read_config(path: Path, device: str = "cpu"):
 
 
 def make_env(cfg, seed: int):
-    """One env of the run's task as train.py makes it (``envs.make_env``); a ToolError when it cannot start."""
+    """One env of the run's task as train.py makes it (``envs.make_env`` with the run's rendering
+    and distraction settings, ``infra.run.env_kwargs``); a ToolError when it cannot start."""
     import envs
+    from infra.run import env_kwargs
     try:
-        return envs.make_env(cfg.task, seed, obs=cfg.obs, size=(cfg.image_size, cfg.image_size),
-                             action_repeat=cfg.action_repeat)
+        return envs.make_env(cfg.task, seed, **env_kwargs(cfg))
     except (ValueError, RuntimeError, ImportError, OSError) as exc:
         raise ToolError(f"cannot make the run's env {cfg.task!r}: "
                         f"{(str(exc).strip().splitlines() or [type(exc).__name__])[0]}") from None
