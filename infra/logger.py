@@ -37,9 +37,16 @@ class Logger:
                                    "[{elapsed}<{remaining}, {rate_fmt}{postfix}]")
 
     def write(self, step: int, metrics: dict) -> None:
-        """Append one record; evaluations also show on the progress bar."""
-        with open(self.path, "a") as handle:
-            handle.write(json.dumps({"step": step, **metrics}) + "\n")
+        """Append one record; evaluations also show on the progress bar. A write that fails (a
+        full disk) is one line (``CheckpointError``): the checkpoints are untouched, and a resume
+        cuts a torn last record back to the checkpoint's."""
+        try:
+            with open(self.path, "a") as handle:
+                handle.write(json.dumps({"step": step, **metrics}) + "\n")
+        except OSError as exc:
+            from infra.checkpoint import CheckpointError
+            raise CheckpointError(f"could not append to {self.path}: {exc.strerror or exc}; the checkpoints are "
+                                  "intact: free some space and run the same command again to resume") from None
         if self.writer is not None:
             for name, value in metrics.items():
                 self.writer.add_scalar(name, value, step)

@@ -399,6 +399,42 @@ def test_a_disk_that_fills_during_a_checkpoint_leaves_the_previous_one(tmp_path,
     assert {p.name for p in (tmp_path / "replay").glob("latents-*")} == named_latents(tmp_path)
 
 
+class TornWrite(FullDisk):
+    """A file whose first write stores 10 bytes, then fails with ENOSPC (a disk full mid-record)."""
+
+    def write(self, data):
+        self.handle.write(data[:10])
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_a_disk_that_fills_while_appending_metrics_is_one_line_and_the_run_resumes(tmp_path, monkeypatch, capsys):
+    from infra import logger
+    real_open, appends = open, []
+
+    def full_open(path, *args, **kwargs):  # the 4th record (after the first checkpoint) hits a full disk
+        handle = real_open(path, *args, **kwargs)
+        if str(path).endswith("metrics.jsonl") and args[:1] == ("a",):
+            appends.append(path)
+            return TornWrite(handle) if len(appends) == 4 else handle
+        return handle
+
+    monkeypatch.setattr(logger, "open", full_open, raising=False)
+    args = [*TINY, "--steps", "60", "--eval-every", "20", "--logdir", str(tmp_path)]
+    assert train.cli(args) == 2
+    errors = error_lines(capsys)
+    assert len(errors) == 1 and "could not append to" in errors[0] and "No space left on device" in errors[0] and \
+        "run the same command again to resume" in errors[0], errors
+    torn = (tmp_path / "metrics.jsonl").read_text()
+    whole = [json.loads(line) for line in torn.splitlines()[:-1]]
+    last_eval = max(r["step"] for r in whole if "eval/return" in r)  # each evaluation is followed by a checkpoint
+    assert checkpoint.load(tmp_path / "checkpoint.pt")["counters"]["step"] == last_eval == 20
+    assert not torn.endswith("\n")  # the record the disk cut short
+    monkeypatch.undo()
+    assert train.cli(args) == 0  # space again: the same command resumes and finishes
+    done = records(tmp_path)  # every line whole JSON again
+    assert [r["step"] for r in done if "eval/return" in r] == [0, 20, 40, 60]
+
+
 def test_a_replay_chunk_that_cannot_be_written_is_one_line(tmp_path, monkeypatch):
     spec = {"image": ((4, 4, 3), torch.uint8), "action": ((2,), torch.float32), "reward": ((), torch.float32),
             "is_first": ((), torch.bool), "is_last": ((), torch.bool), "is_terminal": ((), torch.bool),
