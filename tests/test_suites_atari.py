@@ -6,31 +6,15 @@ the default set. The env tests need the optional extra: without it they skip wit
 (``pytest -m "slow or not slow" tests/test_suites_atari.py``), a few seconds each.
 """
 
-import importlib.util
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 import envs
+from _suites import envs_imports, hide_package, markers, onehot, requirement_pins
 from suites import atari
 
-ROOT = Path(__file__).resolve().parents[1]
 MISSING = atari.missing_extra()
-needs_extra = pytest.mark.skipif(MISSING is not None, reason=f"optional extra not installed ({MISSING})")
-
-
-def env_test(test):
-    """An env test: needs the extra (skips with its reason without it), in the slow set."""
-    return pytest.mark.slow(needs_extra(test))
-
-
-def onehot(index, dim):
-    action = np.zeros(dim, np.float32)
-    action[index] = 1.0
-    return action
+needs_extra, env_test = markers(MISSING)
 
 
 def play(env, actions):
@@ -52,10 +36,7 @@ def test_the_26_games_are_listed_as_atari_tasks():
 
 
 def test_without_the_extra_make_env_refuses_in_one_line_naming_the_requirements(monkeypatch):
-    """ale-py made invisible to find_spec (whether or not it is installed)."""
-    find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *args: None if name == "ale_py" else find_spec(name, *args))
+    hide_package(monkeypatch, "ale_py")
     message = atari.missing_extra()
     assert message == "Atari needs ale-py, not installed: pip install -r requirements-atari.txt (docs/benchmarks.md)"
     with pytest.raises(ImportError) as error:
@@ -64,18 +45,11 @@ def test_without_the_extra_make_env_refuses_in_one_line_naming_the_requirements(
 
 
 def test_importing_envs_does_not_import_ale_py():
-    code = f"import sys; sys.path.insert(0, {str(ROOT)!r}); import envs; print('ale_py' in sys.modules)"
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.split() == ["False"]
+    assert not envs_imports("ale_py")
 
 
 def test_the_requirements_file_installs_the_base_set_and_pins_ale_py():
-    lines = (ROOT / "requirements-atari.txt").read_text().splitlines()
-    assert lines[0].startswith("#") and "pip install -r requirements-atari.txt" in "\n".join(lines[:2])
-    pins = [line for line in lines if line and not line.startswith("#")]
-    assert pins[0] == "-r requirements.txt" and "ale-py==0.11.2" in pins
-    assert all("==" in pin for pin in pins[1:])
+    assert "ale-py==0.11.2" in requirement_pins("requirements-atari.txt")
 
 
 # ------------------------------------------------------------------------------ the envs

@@ -6,7 +6,6 @@ they skip with the reason ``suites.crafter.missing_extra()`` gives; with it they
 set (``pytest -m "slow or not slow" tests/test_suites_crafter.py``), a few seconds each.
 """
 
-import importlib.util
 import math
 import os
 import subprocess
@@ -16,23 +15,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import _suites
 import envs
+from _suites import envs_imports, hide_package, markers, requirement_pins
 from suites import crafter
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSING = crafter.missing_extra()
-needs_extra = pytest.mark.skipif(MISSING is not None, reason=f"optional extra not installed ({MISSING})")
-
-
-def env_test(test):
-    """An env test: needs the extra (skips with its reason without it), in the slow set."""
-    return pytest.mark.slow(needs_extra(test))
+needs_extra, env_test = markers(MISSING)
 
 
 def onehot(index, dim=crafter.NUM_ACTIONS):
-    action = np.zeros(dim, np.float32)
-    action[index] = 1.0
-    return action
+    return _suites.onehot(index, dim)
 
 
 def play(env, actions):
@@ -56,10 +50,7 @@ def test_the_task_is_listed_with_22_achievement_keys():
 
 
 def test_without_the_extra_make_env_refuses_in_one_line_naming_the_requirements(monkeypatch):
-    """crafter made invisible to find_spec (whether or not it is installed)."""
-    find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *args: None if name == "crafter" else find_spec(name, *args))
+    hide_package(monkeypatch, "crafter")
     message = crafter.missing_extra()
     assert message == ("Crafter needs crafter, not installed: pip install -r requirements-crafter.txt "
                        "(docs/benchmarks.md)")
@@ -69,18 +60,12 @@ def test_without_the_extra_make_env_refuses_in_one_line_naming_the_requirements(
 
 
 def test_importing_envs_does_not_import_crafter():
-    code = f"import sys; sys.path.insert(0, {str(ROOT)!r}); import envs; print('crafter' in sys.modules)"
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.split() == ["False"]
+    assert not envs_imports("crafter")
 
 
 def test_the_requirements_file_installs_the_base_set_and_pins_crafter():
-    lines = (ROOT / "requirements-crafter.txt").read_text().splitlines()
-    assert lines[0].startswith("#") and "pip install -r requirements-crafter.txt" in "\n".join(lines[:2])
-    pins = [line for line in lines if line and not line.startswith("#")]
-    assert pins[0] == "-r requirements.txt" and "crafter==1.8.0" in pins and "ruamel.yaml==0.17.40" in pins
-    assert all("==" in pin for pin in pins[1:])
+    pins = requirement_pins("requirements-crafter.txt")
+    assert "crafter==1.8.0" in pins and "ruamel.yaml==0.17.40" in pins
 
 
 def test_success_rates_are_the_percent_of_episodes_with_a_count_above_zero():

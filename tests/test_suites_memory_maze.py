@@ -8,7 +8,6 @@ takes seconds to build and each reset builds a new one (MuJoCo compiles the mode
 context), so the tests share one env where they can.
 """
 
-import importlib.util
 import math
 import os
 import subprocess
@@ -18,23 +17,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import _suites
 import envs
+from _suites import envs_imports, hide_package, markers, requirement_pins
 from suites import memory_maze
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSING = memory_maze.missing_extra()
-needs_extra = pytest.mark.skipif(MISSING is not None, reason=f"optional extra not installed ({MISSING})")
-
-
-def env_test(test):
-    """An env test: needs the extra (skips with its reason without it), in the slow set."""
-    return pytest.mark.slow(needs_extra(test))
+needs_extra, env_test = markers(MISSING)
 
 
 def onehot(index, dim=memory_maze.NUM_ACTIONS):
-    action = np.zeros(dim, np.float32)
-    action[index] = 1.0
-    return action
+    return _suites.onehot(index, dim)
 
 
 ACTIONS = (1, 1, 2, 1, 5)  # forward, forward, left, forward, forward + right
@@ -50,10 +44,7 @@ def test_the_four_mazes_are_listed():
 
 
 def test_without_the_extra_make_env_refuses_in_one_line_naming_the_requirements(monkeypatch):
-    """memory_maze made invisible to find_spec (whether or not it is installed)."""
-    find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *args: None if name == "memory_maze" else find_spec(name, *args))
+    hide_package(monkeypatch, "memory_maze")
     message = memory_maze.missing_extra()
     assert message == ("Memory Maze needs memory-maze, not installed: pip install -r requirements-memory-maze.txt "
                        "(docs/benchmarks.md)")
@@ -64,17 +55,12 @@ def test_without_the_extra_make_env_refuses_in_one_line_naming_the_requirements(
 
 
 def test_importing_envs_does_not_import_memory_maze():
-    code = f"import sys; sys.path.insert(0, {str(ROOT)!r}); import envs; print('memory_maze' in sys.modules)"
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.split() == ["False"]
+    assert not envs_imports("memory_maze")
 
 
 def test_the_requirements_file_installs_the_base_set_and_pins_memory_maze():
-    lines = (ROOT / "requirements-memory-maze.txt").read_text().splitlines()
-    assert lines[0].startswith("#") and "pip install -r requirements-memory-maze.txt" in "\n".join(lines[:3])
-    pins = [line for line in lines if line and not line.startswith("#")]
-    assert pins == ["-r requirements.txt", "memory-maze==1.0.3"]
+    assert requirement_pins("requirements-memory-maze.txt", header_lines=3) == ["-r requirements.txt",
+                                                                                 "memory-maze==1.0.3"]
 
 
 def test_episode_lengths_of_the_official_run():
