@@ -132,6 +132,7 @@ class Agent(nn.Module):
         dreamerpro = getattr(self.world_model, "dreamerpro", None)
 
         slow_before = self.behavior.update_slow_critic(int(self.updates))  # before the losses (official order)
+        norm_before = [stat.clone() for stat in self.behavior.ret_norm.buffers()]  # for a skipped update
         if dreamerpro is not None:
             ema_before = dreamerpro.update_ema_(self.world_model.encoder)  # the EMA targets move before the losses
         with self._autocast(device):
@@ -140,7 +141,6 @@ class Agent(nn.Module):
             start_stoch = post["stoch"].detach().reshape(-1, *post["stoch"].shape[2:])  # (N, S, K)
             start_deter = post["deter"].detach().reshape(-1, post["deter"].shape[-1])  # (N, D)
             traj = self.behavior.imagine(self.world_model, start_stoch, start_deter)
-            norm_before = [stat.clone() for stat in self.behavior.ret_norm.buffers()]
             scale = self.behavior.ret_norm.update(traj["ret"])
             ac_losses, ac_metrics = self.behavior.loss(traj, scale, post["feat"], batch)
         losses = {**wm_losses, **ac_losses}

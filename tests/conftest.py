@@ -13,6 +13,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+import fast  # noqa: E402  (the repository's, importable once ROOT is on the path)
+
 # The default run spreads the tests over one pytest-xdist worker per core (pytest.ini's ``-n auto``):
 # each worker, and each train.py it starts, gets the cores divided among the workers (at most two:
 # the unit tests are small and more threads only add contention). Two workers that each let torch
@@ -28,7 +30,6 @@ def plain_forms_at_the_start():
     """Every test starts with fast/'s forms off, as a fresh process has them: train.main and
     tools/bench.py switch them on for the whole process, and a later test in the same worker
     (whichever xdist sends it) must not inherit that. A test that wants them enables them."""
-    import fast
     fast.disable()
     yield
 

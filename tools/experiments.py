@@ -30,7 +30,8 @@ preemption; run the same command again after anything went wrong). Run folders:
 with ROOT ``runs/experiments`` (``--root``). A run that an experiment listed earlier in
 ``EXPERIMENTS`` also trains (the same train.py configuration: task, seed, frames, every setting) is
 that experiment's run and folder, trained once and read by both reports: augmentation's and
-batch's R2-Dreamer runs on DMC tasks are dmc's (``shared FOLDER`` on stderr says which). Saliency pictures go to ``ROOT/SCALE/saliency/ARM/TASK/seedS.png``, the benchmark to
+batch's R2-Dreamer runs on DMC tasks are dmc's (``shared FOLDER`` on stderr says which).
+Saliency pictures go to ``ROOT/SCALE/saliency/ARM/TASK/seedS.png``, the benchmark to
 ``ROOT/SCALE/speed/bench.json``, submitit's logs to ``ROOT/SCALE/EXPERIMENT/submitit``.
 
 **Scales.** ``--scale paper`` is the paper's protocol (§4): every task of the experiment,
@@ -322,7 +323,8 @@ def train_jobs(grid: Grid, root: str, extra: list, check_folders: bool = True) -
         owner = owners.get(run_key(job.config))
         if owner:
             logdir = owner[1]
-            args = [logdir if previous == "--logdir" else value for previous, value in zip(["", *job.args], job.args)]
+            args = list(job.args)
+            args[args.index("--logdir") + 1] = logdir
             job = dataclasses.replace(job, logdir=logdir, args=args, config={**job.config, "logdir": logdir})
         jobs.append((arm, job))
     return jobs
@@ -556,8 +558,8 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
     lines = [f"# {e.name} at the {grid.scale} scale", "",
              f"The paper's claim ({'§' + e.section.lstrip('§') if e.section.startswith('§') else 'its ' + e.section}): "
              f"{e.claim}.", "",
-             f"Runs: {folder}/ARM/TASK/seedS{shared_text(results, folder)}; {len(grid.arms)} arms × {len(grid.tasks)} tasks × {len(grid.seeds)} "
-             f"seeds = {expected} runs, {len(results)} started, "
+             f"Runs: {folder}/ARM/TASK/seedS{shared_text(results, folder)}; {len(grid.arms)} arms × "
+             f"{len(grid.tasks)} tasks × {len(grid.seeds)} seeds = {expected} runs, {len(results)} started, "
              f"{sum(result.final is not None for result in results)} finished "
              f"(an evaluation at ≥ {grid.frames:,} frames). Final score of a run: the mean of its last {args.last} "
              f"evaluation(s) up to the first at ≥ {grid.frames:,} frames, normalised (DMC return / 1000, "
@@ -623,7 +625,8 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
 
 
 def shared_text(results: list, folder: str) -> str:
-    """", the runs of ARM in FOLDER/TASK/seedS (shared)" for arms whose runs an earlier experiment has."""
+    """", ARM's runs in FOLDER/TASK/seedS (the same runs as there)" for each arm whose runs lie in
+    an earlier experiment's folder (shared runs), else ""."""
     shared = {}
     for result in results:
         if Path(folder) not in result.path.parents:
