@@ -21,7 +21,6 @@ Shapes: B × T replay batch, N = B·T, S × K latents, D deter, A actions, F fea
 from __future__ import annotations
 
 import contextlib
-import math
 
 import torch
 import torch.nn as nn

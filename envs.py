@@ -290,7 +290,7 @@ class DMCEnv:
 # ------------------------------------------------------------------------------ factory
 
 
-def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_repeat: int = 2,
+def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_repeat: int | None = None,
              fast_render: bool = False, distraction: distracting.Distraction | None = None):
     """Build one environment by name.
 
@@ -300,7 +300,8 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
         seed: environment seed (use run seed + env index).
         obs: "pixels" for ``image`` (H, W, 3) uint8, "state" for a float32 ``state`` vector.
         size: (height, width) of rendered images.
-        action_repeat: frames per agent step; rewards are summed over them.
+        action_repeat: frames per agent step; rewards are summed over them. None: the suite's
+            protocol (4 for Atari, 1 for Crafter, 2 for the others).
         fast_render: MuJoCo tasks only: no shadows, multisampling or reflections (faster,
             but the images differ from the paper's).
         distraction: ``dcs_<task>`` only: what the Distracting Control Suite distracts
@@ -315,6 +316,9 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
         ImportError: a suite's package is not installed (one line naming the install).
     """
     suite_name = check_task(task)
+    discrete_suites = {"atari": atari, "crafter": crafter, "memorymaze": memory_maze}
+    if action_repeat is None:  # the suite's protocol
+        action_repeat = discrete_suites[suite_name].ACTION_REPEAT if suite_name in discrete_suites else 2
     check_obs_args(obs, action_repeat)
     if distraction is not None and suite_name != "distracting":
         raise ValueError(f"distraction settings apply to the Distracting Control Suite's "
@@ -322,7 +326,6 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
     if suite_name == "synthetic":
         synthetic = SyntheticDotDiscrete if task == "synthetic_dot_discrete" else SyntheticDot
         return synthetic(seed=seed, obs=obs, size=size, action_repeat=action_repeat)
-    discrete_suites = {"atari": atari, "crafter": crafter, "memorymaze": memory_maze}
     if suite_name in discrete_suites:
         module = discrete_suites[suite_name]
         missing = module.missing_extra()

@@ -19,8 +19,6 @@ Two settings make it work:
 
 from __future__ import annotations
 
-import torch
-
 
 def compile_agent(agent) -> None:
     """Compile ``agent``'s per-step pieces in place (see the module docstring)."""

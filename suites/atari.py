@@ -52,6 +52,7 @@ INSTALL = "pip install -r requirements-atari.txt"
 
 TIME_LIMIT = 108_000  # frames per episode (the emulator's frames; the no-op start not counted)
 NOOP_MAX = 30  # at most this many no-op frames after each reset
+ACTION_REPEAT = 4  # frames per agent step: the official code's atari100k config
 POOLING = 2  # the image is the maximum over this many last frames of each action repeat
 
 
@@ -62,7 +63,7 @@ def missing_extra() -> str | None:
     return None
 
 
-def make(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_repeat: int = 4,
+def make(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_repeat: int = ACTION_REPEAT,
          **kwargs) -> "AtariEnv":
     """Build the ``atari_<game>`` env (keyword arguments: those of ``AtariEnv``)."""
     return AtariEnv(task, seed, obs=obs, size=size, action_repeat=action_repeat, **kwargs)
@@ -98,7 +99,7 @@ class AtariEnv:
     log_keys = ()
 
     def __init__(self, task: str, seed: int = 0, obs: str = "pixels", size=(64, 64),
-                 action_repeat: int = 4, time_limit: int = TIME_LIMIT, noops: int = NOOP_MAX):
+                 action_repeat: int = ACTION_REPEAT, time_limit: int = TIME_LIMIT, noops: int = NOOP_MAX):
         """Create the game.
 
         Args:

@@ -70,6 +70,7 @@ LOG_PREFIX = "log_achievement_"
 LOG_KEYS = tuple(LOG_PREFIX + name for name in ACHIEVEMENTS)
 NUM_ACTIONS = 17  # len(crafter.constants.actions): noop, 4 moves, do, sleep, 4 places, 6 makes
 TIME_LIMIT = 1000  # frames per episode at most: the official code's crafter config
+ACTION_REPEAT = 1  # frames per agent step: the official crafter config
 
 
 def missing_extra() -> str | None:
@@ -193,7 +194,7 @@ class CrafterEnv:
     action_dim = NUM_ACTIONS
 
     def __init__(self, task: str = "crafter_reward", seed: int = 0, obs: str = "pixels", size=(64, 64),
-                 action_repeat: int = 1, time_limit: int = TIME_LIMIT):
+                 action_repeat: int = ACTION_REPEAT, time_limit: int = TIME_LIMIT):
         """Create the game.
 
         Args:
@@ -290,7 +291,7 @@ class CrafterEnv:
         self._done = True
 
 
-def make(task: str, seed: int = 0, obs: str = "pixels", size=(64, 64), action_repeat: int = 1,
+def make(task: str, seed: int = 0, obs: str = "pixels", size=(64, 64), action_repeat: int = ACTION_REPEAT,
          time_limit: int = TIME_LIMIT) -> CrafterEnv:
     """The Crafter env of ``task`` (see ``CrafterEnv``); ``envs.make_env`` calls this."""
     return CrafterEnv(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat, time_limit=time_limit)

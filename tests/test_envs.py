@@ -99,6 +99,23 @@ def test_bad_arguments_give_clear_errors():
         env.step(np.zeros(3))
 
 
+@pytest.mark.parametrize("task, suite", [("atari_pong", "atari"), ("crafter_reward", "crafter"),
+                                         ("memorymaze_9x9", "memorymaze")])
+def test_default_action_repeat_is_the_suites_protocol(monkeypatch, task, suite):
+    """``make_env`` without ``action_repeat`` builds an optional suite's env at its protocol's
+    repeat (train.py's SUITE_SETTINGS: 4 for Atari, 1 for Crafter), not DMC's 2; an explicit
+    value is passed through. The suites' packages are not needed: their ``make`` is replaced."""
+    import train
+    module = {"atari": envs.atari, "crafter": envs.crafter, "memorymaze": envs.memory_maze}[suite]
+    calls = []
+    monkeypatch.setattr(module, "missing_extra", lambda: None)
+    monkeypatch.setattr(module, "make", lambda task, **kwargs: calls.append(kwargs["action_repeat"]))
+    envs.make_env(task, 0)
+    envs.make_env(task, 0, action_repeat=3)
+    assert calls == [train.SUITE_SETTINGS[suite]["action_repeat"], 3]
+    assert module.ACTION_REPEAT == train.SUITE_SETTINGS[suite]["action_repeat"]
+
+
 # ----------------------------------------------------------------------------- one task per suite
 
 
