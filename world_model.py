@@ -130,7 +130,7 @@ class WorldModel(nn.Module):
             # A second pass on two shifted views of the batch (2B sequences), from the same context.
             views = self.dreamerpro.augment({k: batch[k] for k in ("image", "state", "prev_action", "is_first")
                                              if k in batch})
-            embed_aug = self.encoder(views)  # (2B, T, E)
+            embed_aug = self.dreamerpro.embed_views(self.encoder, views, embed)  # (2B, T, E)
             stoch0, deter0 = context
             post_aug = self.rssm.observe(stoch0.repeat(2, 1, 1), deter0.repeat(2, 1), views["prev_action"],
                                          embed_aug, views["is_first"])

@@ -221,6 +221,25 @@ class DreamerProHead(nn.Module):
         doubled["image"] = random_shift(doubled["image"], self.shift, generator)
         return doubled
 
+    def embed_views(self, encoder: nn.Module, views: dict, embed: torch.Tensor) -> torch.Tensor:
+        r"""e_t of the two views: the online encoder on the (2B, T) ``views``, with gradient.
+
+        Args:
+            encoder: the world model's online encoder.
+            views: ``augment`` output, (2B, T, ...).
+            embed: (B, T, E), the clean pass's embeddings of the unaugmented batch; unused here.
+                (fast/dreamerpro.py: at ``shift`` = 0 both views are that batch, and its form
+                returns ``embed`` twice instead of encoding them again.)
+        Returns:
+            (2B, T, E).
+        """
+        return encoder(views)
+
+    def target_projections(self, views: dict) -> torch.Tensor:
+        r"""ū_t = ḡ_o(f̄_o(o_t)), the EMA encoder and projection on the (2B, T) ``views``:
+        (2B, T, P). The caller takes no gradient (the targets are constants)."""
+        return self.ema_obs_proj(self.ema_encoder(views))
+
     def _moved_by_update(self) -> list:
         """The tensors ``update_ema_`` changes in place."""
         return [self.prototypes, *self.ema_encoder.parameters(), *self.ema_obs_proj.parameters(), self.ema_updates]
@@ -280,7 +299,7 @@ class DreamerProHead(nn.Module):
         obs_proj = self.obs_proj(embed_aug).float()  # u, (2B, T, P)
         feat_proj = self.feat_proj(feat_aug).float()  # w, (2B, T, P)
         with torch.no_grad():  # sg: the targets come from the EMA encoder and projection
-            ema_proj = self.ema_obs_proj(self.ema_encoder(obs_aug)).float()  # ū, (2B, T, P)
+            ema_proj = self.target_projections(obs_aug).float()  # ū, (2B, T, P)
         start = self.warm_up
         obs_scores = _scores(obs_proj[:, start:], prototypes)  # (2B, T', K)
         feat_scores = _scores(feat_proj[:, start:], prototypes)  # (2B, T', K)

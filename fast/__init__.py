@@ -19,6 +19,8 @@ all in place or takes them all out:
     torch.nn.Linear.forward (CPU)                     fast/linear.py          MKL's slower transposed-weight GEMM
     rssm.RSSM.core (no gradient)                      fast/gru.py             the block copies of the block-GRU
     distributions.TwoHot.mean                         fast/twohot.py          255-wide products and row sums
+    baselines.dreamerpro.DreamerProHead.embed_views   fast/dreamerpro.py      DreamerPro without augmentation:
+      and .target_projections                                                 encoding its unshifted views again
 
 The switch replaces those class attributes, so it acts on models built before or after it.
 Call it before ``torch.compile``: dynamo traces whichever form is in place then (the weight
@@ -36,7 +38,8 @@ import networks
 import optim
 import rssm
 from baselines import decoder
-from fast import gru, laprop, linear, rmsnorm, twohot, upsample_conv, weight_tape
+from baselines.dreamerpro import DreamerProHead
+from fast import dreamerpro, gru, laprop, linear, rmsnorm, twohot, upsample_conv, weight_tape
 
 # (owner, attribute, fast form): the fast form computes what owner.attribute computes.
 REPLACEMENTS = (
@@ -47,6 +50,8 @@ REPLACEMENTS = (
     (nn.Linear, "forward", linear.forward),
     (rssm.RSSM, "core", gru.core),
     (distributions.TwoHot, "mean", twohot.mean),
+    (DreamerProHead, "embed_views", dreamerpro.embed_views),
+    (DreamerProHead, "target_projections", dreamerpro.target_projections),
 )
 # The plain step as torch.optim will have it after the first LaProp is made (inside its hooks).
 optim.LaProp.step = laprop.with_optimizer_hooks(vars(optim.LaProp)["step"])

@@ -51,6 +51,7 @@ def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
     (["--threads", "-1"], "--threads"),
     (["--thread-counts", "1,0"], "--thread-counts"),
     (["--fast-skip", "RSSM.cor"], "--fast-skip"),
+    (["--shift-pad", "-1"], "--shift-pad"),
 ])
 def test_bench_bad_input_is_one_error_line_before_any_work(argv, message, capsys, monkeypatch):
     if "cuda" in argv and torch.cuda.is_available():
@@ -110,3 +111,12 @@ def test_bench_run_splits_a_whole_run(tmp_path, capsys):
     assert run["eval_act"]["s"] + run["eval_env_step"]["s"] <= run["evaluate"]["s"]
     assert "s per 1,000 frames" in capsys.readouterr().out
     assert bench.Agent.update.__name__ == "update"  # the timers are gone after the run
+
+
+@pytest.mark.parametrize("pad", [0, 3])
+def test_bench_shift_pad_reaches_dreamerpro(pad):
+    """--shift-pad sets DreamerPro's largest view shift (0: DreamerPro without augmentation)."""
+    import train
+    cfg = train.Config(**train.SIZES["debug"], shift_pad=pad)
+    agent = bench.make_agent(cfg, "dreamerpro", False, torch.device("cpu"))
+    assert agent.world_model.dreamerpro.shift == pad

@@ -1,7 +1,7 @@
 """Tests of fast/: the switch, and each fast form against the plain form it replaces (values and
 gradients in float64, closeness under bf16 autocast where the fast form rounds its own way):
 RMSNorm, the LaProp step, the decoder's sub-pixel convolution, the NN-layout linear layer, the
-no-gradient block-GRU step and the two-hot mean. The weight tape (the fast ``RSSM.observe``)
+no-gradient block-GRU step, the two-hot mean and DreamerPro's unshifted views. The weight tape (the fast ``RSSM.observe``)
 has its own file, test_fast_weight_tape.py."""
 
 import io
@@ -17,6 +17,7 @@ import networks
 import optim
 import rssm
 from baselines.decoder import ConvDecoder
+from baselines.dreamerpro import DreamerProHead
 from fast import linear as fast_linear, twohot as fast_twohot
 from fast.upsample_conv import interleave_phases, subpixel_conv, upsample_taps
 
@@ -24,9 +25,10 @@ from fast.upsample_conv import interleave_phases, subpixel_conv, upsample_taps
 # ------------------------------------------------------------------------------- switch
 def test_enable_puts_every_fast_form_in_place_and_disable_puts_the_plain_ones_back():
     owners = {name: (owner, attribute) for name, (owner, attribute) in zip(
-        ("rmsnorm", "observe", "laprop", "decoder", "linear", "core", "twohot_mean"),
+        ("rmsnorm", "observe", "laprop", "decoder", "linear", "core", "twohot_mean", "views", "targets"),
         [(networks.RMSNorm, "forward"), (rssm.RSSM, "observe"), (optim.LaProp, "step"), (ConvDecoder, "upsample_conv"),
-         (nn.Linear, "forward"), (rssm.RSSM, "core"), (distributions.TwoHot, "mean")])}
+         (nn.Linear, "forward"), (rssm.RSSM, "core"), (distributions.TwoHot, "mean"),
+         (DreamerProHead, "embed_views"), (DreamerProHead, "target_projections")])}
     assert [(owner, name) for owner, name, _ in fast.REPLACEMENTS] == list(owners.values())
     with fast.enabled(False):
         plain = {key: vars(owner)[attr] for key, (owner, attr) in owners.items()}
@@ -396,3 +398,43 @@ def test_fast_twohot_mean_takes_the_plain_form_for_bins_that_are_not_symmetric()
         plain = distributions.TwoHot(logits, bins).mean()
     with fast.enabled(True):
         assert torch.equal(distributions.TwoHot(logits, bins).mean(), plain)
+
+
+# ------------------------------------------------------------ DreamerPro's unshifted views
+@pytest.mark.parametrize("shift", [0, 3])
+def test_fast_dreamerpro_encodes_unshifted_views_once(shift):
+    """With shift 0 (DreamerPro without augmentation) the fast forms encode the batch once with
+    each encoder (the online one in the clean pass, the EMA one for the targets, B sequences)
+    and give the plain forms' losses, gradients and random stream (float64); with a shift they
+    are the plain forms. (The whole update: test_fast_update.py.)"""
+    from test_agent import DEBUG, OBS, A, B, T, random_replay
+    from agent import Agent
+    agent = Agent(OBS, A, model={**DEBUG, "rep_loss": "dreamerpro", "dreamerpro": {"shift": shift}}).double()
+    wm = agent.world_model
+    sample = random_replay(agent).sample(B, T)
+    batch, *context = agent.split_sample({k: v.double() if v.is_floating_point() else v for k, v in sample.items()})
+    results = {}
+    for flag in (True, False):
+        calls = {"online": [], "ema": []}
+        hooks = [wm.encoder.register_forward_hook(lambda m, i, o: calls["online"].append(o.shape[0])),
+                 wm.dreamerpro.ema_encoder.register_forward_hook(lambda m, i, o: calls["ema"].append(o.shape[0]))]
+        with fast.enabled(flag):
+            torch.manual_seed(1)
+            losses, _, _ = wm.loss(batch, *context)
+            after = torch.rand(())  # the random stream after the losses
+        for hook in hooks:
+            hook.remove()
+        wm.zero_grad()
+        sum(losses.values()).backward()
+        grads = [p.grad.clone() for p in wm.parameters() if p.grad is not None]
+        results[flag] = losses, grads, after, calls
+    (fast_losses, fast_grads, fast_after, fast_calls), (plain_losses, plain_grads, plain_after, plain_calls) = \
+        results[True], results[False]
+    assert plain_calls == {"online": [B, 2 * B], "ema": [2 * B]}
+    assert fast_calls == ({"online": [B], "ema": [B]} if shift == 0 else plain_calls)
+    assert fast_losses.keys() == plain_losses.keys() and fast_after == plain_after
+    for name in fast_losses:
+        torch.testing.assert_close(fast_losses[name], plain_losses[name], rtol=1e-10, atol=1e-12)
+    assert len(fast_grads) == len(plain_grads) and any(g.abs().sum() > 0 for g in fast_grads)
+    for a, b in zip(fast_grads, plain_grads):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)

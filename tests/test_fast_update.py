@@ -10,10 +10,15 @@ from agent import Agent
 from test_agent import DEBUG, OBS, A, B, T, random_replay
 
 
-@pytest.mark.parametrize("rep_loss", ["r2", "dreamer"])
-def test_fast_and_plain_updates_agree_in_float64(rep_loss, monkeypatch):
+@pytest.mark.parametrize("rep_loss, extra", [("r2", {}), ("dreamer", {}),
+                                              ("dreamerpro", {"dreamerpro": {"shift": 0, "freeze_prototypes": 0}}),
+                                              ("dreamerpro", {"dreamerpro": {"shift": 3, "freeze_prototypes": 0}})],
+                         ids=["r2", "dreamer", "dreamerpro-noaug", "dreamerpro"])
+def test_fast_and_plain_updates_agree_in_float64(rep_loss, extra, monkeypatch):
+    """(DreamerPro without augmentation, shift 0: its views' embeddings and targets are the clean
+    pass's, fast/dreamerpro.py; the prototypes unfrozen so that their gradient is compared too.)"""
     torch.manual_seed(0)
-    agents = [Agent(OBS, A, model={**DEBUG, "rep_loss": rep_loss}).double() for _ in range(2)]
+    agents = [Agent(OBS, A, model={**DEBUG, "rep_loss": rep_loss, **extra}).double() for _ in range(2)]
     agents[1].load_state_dict(agents[0].state_dict())
     sample = random_replay(agents[0]).sample(B, T)
     sample = {k: v.double() if v.is_floating_point() else v for k, v in sample.items()}

@@ -73,6 +73,8 @@ def fake_replay(agent: Agent, cfg: train.Config, batch_length: int, device) -> R
 
 def make_agent(cfg: train.Config, rep_loss: str, amp: bool, device, compile_steps: bool = False) -> Agent:
     model = {name: getattr(cfg, name) for name in train.MODEL_FIELDS} | {"rep_loss": rep_loss}
+    if rep_loss == "dreamerpro":
+        model["dreamerpro"] = {"shift": cfg.shift_pad}
     obs_space = {"image": ((cfg.image_size, cfg.image_size, 3), np.uint8)}
     agent = Agent(obs_space, ACTION_DIM, model=model, amp=amp).to(device)
     if compile_steps:
@@ -103,14 +105,16 @@ def count_flops(agent: Agent, replay: Replay, batch: int, length: int) -> dict:
     return {"total": counter.get_total_flops() / 1e9, "by_op": dict(sorted(by_op.items(), key=lambda kv: -kv[1]))}
 
 
-def matmul_peak(dtype: torch.dtype, device, size: int = 2048, reps: int = 20) -> float:
-    """GFLOP/s of a large square matmul: the machine's practical peak for this dtype."""
+def matmul_peak(dtype: torch.dtype, device, size: int = 2048, reps: int = 20, budget_s: float = 5.0) -> float:
+    """GFLOP/s of a large square matmul: the machine's practical peak for this dtype. At most
+    ``reps`` timed products, and none started after ``budget_s`` seconds (at least two): on a
+    CPU without bf16 units one bf16 product of this size takes about a minute."""
     a = torch.randn(size, size, device=device).to(dtype)
     b = torch.randn(size, size, device=device).to(dtype)
-    for _ in range(5):
+    for _ in range(2):
         a @ b
-    times = []
-    for _ in range(reps):
+    times, start_all = [], time.perf_counter()
+    while len(times) < reps and (len(times) < 2 or time.perf_counter() - start_all < budget_s):
         start = time.perf_counter()
         a @ b
         if a.is_cuda:
@@ -392,6 +396,9 @@ def main(argv=None) -> dict:
                         help="untimed updates first (the allocator settles over the first few)")
     parser.add_argument("--precisions", default="fp32,bf16", type=lambda s: s.split(","),
                         help="comma-separated: fp32 and/or bf16 (autocast) (default fp32,bf16)")
+    parser.add_argument("--shift-pad", type=int, default=3,
+                        help="the largest shift of DreamerPro's two views (train.py's --shift-pad; 0: DreamerPro "
+                             "without augmentation) (default 3)")
     parser.add_argument("--rep-losses", default="r2,dreamer", type=lambda s: s.split(","),
                         help="comma-separated agents: r2, dreamer, infonce, dreamerpro (default r2,dreamer)")
     parser.add_argument("--forms", default="fast,plain", type=lambda s: s.split(","),
@@ -475,24 +482,28 @@ def main(argv=None) -> dict:
     kept = device.type == "cpu" and args.keep_freed_memory and keep_freed_memory()  # as train.py does
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = train.Config(**train.SIZES[args.size])
+    if args.shift_pad < 0:
+        parser.error(f"--shift-pad must be 0 or more, got {args.shift_pad}")
+    cfg = train.Config(**train.SIZES[args.size], shift_pad=args.shift_pad)
     info = {"machine": platform.processor() or platform.machine(), "cpus": torch.get_num_threads(),
-            "torch": torch.__version__, "device": str(device), "size": args.size,
+            "torch": torch.__version__, "device": str(device), "size": args.size, "shift_pad": args.shift_pad,
             "batch": [args.batch_size, args.batch_length], "allocator": "glibc, freed memory kept" if kept else "default"}
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
     # The peak is measured before and after the updates and the higher figure kept: on a shared
     # machine one measurement can land in a slow spell and flatter the update's fraction of it.
-    peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
+    dtypes = {name: dtype for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16))
+              if name == "fp32" or name in args.precisions}  # the precisions timed (fp32 always)
+    peaks = {name: matmul_peak(dtype, device) for name, dtype in dtypes.items()}
     updates = {} if args.no_updates else bench_updates(cfg, args, device)
-    peaks_after = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
+    peaks_after = {name: matmul_peak(dtype, device) for name, dtype in dtypes.items()}
     info["matmul_peak_before_after"] = {name: [peaks[name], peaks_after[name]] for name in peaks}
     peaks = {name: max(peaks[name], peaks_after[name]) for name in peaks}
     result = {"info": info, "matmul_peak_gflops": peaks, "updates": updates}
     if not args.no_env:
         result["collection"] = bench_collection(args, cfg)
     print(f"machine: {info}")
-    print(f"matmul peak: fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
+    print("matmul peak: " + ", ".join(f"{name} {value:.0f} GFLOP/s" for name, value in peaks.items()))
     for name, row in updates.items():
         peak = peaks[name.split("/")[1]]
         print(f"update {name:>20}: median {row['median_s']:.3f} s, min {row['min_s']:.3f} s, "
