@@ -121,6 +121,11 @@ def test_dry_run_at_the_cpu_scale_lists_the_table_and_prints_what_differs(name, 
         folders = [Path(line[line.index("--logdir") + 1]).relative_to(root / "cpu").parts for line in words]
         assert all(owner in earlier_or_same(name) for owner, *_ in folders)
         assert {arm for owner, arm, *_ in folders if owner == name} <= set(arms)
+        # 20,000 frames at 16 frames an update: the official 10,000-update freeze outlasts the run
+        frozen = "DreamerPro's prototypes stay frozen for the whole run: --pro-freeze 10,000 updates"
+        assert (f"{frozen} (the official setting) against the run's {frames // 16:,} (the paper's runs: frozen for "
+                f"the first 10,000 of 252,500)" in err) == any(experiments.ARMS[arm][1][1] == "dreamerpro"
+                                                                for arm in arms)
     if name == "speed":
         assert " --size small " in lines[0] and "bench.py --size small" in err
 

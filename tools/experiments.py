@@ -356,7 +356,7 @@ def speed_jobs(grid: Grid, root: str, extra: list) -> list:
 def recipe_differences(grid: Grid, train) -> list:
     """Lines naming every train.py setting in which the cpu-scale runs differ from the paper's,
     from train.py's own parser (the paper's flags against the cpu flags, field by field)."""
-    lines = []
+    lines, notes = [], []
     seen = {}
     for arm in grid.arms:
         e = grid.experiment
@@ -366,11 +366,20 @@ def recipe_differences(grid: Grid, train) -> list:
                         for item in dataclasses.fields(paper)
                         if item.name not in ("steps", "recipe") and getattr(paper, item.name) != getattr(cpu, item.name))
         seen.setdefault(changed, []).append(arm)
+        if cpu.rep_loss == "dreamerpro" and cpu.pro_freeze >= run_updates(cpu) and not notes:
+            notes.append(f"DreamerPro's prototypes stay frozen for the whole run: --pro-freeze {cpu.pro_freeze:,} "
+                         f"updates (the official setting) against the run's {run_updates(cpu):,} (the paper's runs: "
+                         f"frozen for the first {paper.pro_freeze:,} of {run_updates(paper):,})")
     for changed, arms in seen.items():
         who = "" if len(seen) == 1 else f" ({', '.join(arms)})"
         text = ", ".join(f"{name} {value!s} (paper {old!s})" for name, old, value in changed) or "none"
         lines.append(f"train.py settings of {shlex.join(CPU_TRAIN_FLAGS)}{who}: {text}")
-    return lines
+    return lines + notes
+
+
+def run_updates(cfg) -> int:
+    """The updates of a whole run of ``cfg``: one per B·T·repeat / train_ratio frames (train.updates_due)."""
+    return int(cfg.steps * cfg.train_ratio / (cfg.batch_size * cfg.batch_length * cfg.action_repeat))
 
 
 def differences(grid: Grid, extra: list) -> list:
