@@ -8,6 +8,7 @@ slow set adds every task at the hardest settings and the envs in worker processe
 """
 
 import dataclasses
+import importlib.util
 import math
 import os
 import subprocess
@@ -138,13 +139,23 @@ def test_bad_settings_are_one_line(args, message, capsys):
     assert code == 2 and len(errors) == 1 and message in errors[0], errors
 
 
-def test_without_the_extra_one_line_says_what_to_install(monkeypatch, capsys):
-    """Simulated: find_spec finds no distracting_control (the check imports nothing)."""
+@pytest.mark.parametrize("hidden, named", [
+    (("distracting_control",), "distracting-control"),
+    (("distracting_control", "cv2", "PIL"), "distracting-control, opencv-python-headless, pillow")])
+def test_without_the_extra_one_line_says_what_to_install(hidden, named, monkeypatch, capsys):
+    """Simulated, whatever this machine has: find_spec finds none of ``hidden`` and the extra's
+    other modules (the check imports nothing)."""
     real_find_spec = distracting.importlib.util.find_spec
-    monkeypatch.setattr(distracting.importlib.util, "find_spec",
-                        lambda name, *a: None if name == "distracting_control" else real_find_spec(name, *a))
+    present = object()  # a stand-in spec: find_spec only has to find something
+
+    def find_spec(name, *args):
+        if name in hidden:
+            return None
+        return present if name in distracting._MODULES else real_find_spec(name, *args)
+
+    monkeypatch.setattr(distracting.importlib.util, "find_spec", find_spec)
     code, errors = cli_error(capsys, "--task", "dcs_walker_walk")
-    assert code == 2 and errors == ["error: the Distracting Control Suite needs distracting-control, not installed: "
+    assert code == 2 and errors == [f"error: the Distracting Control Suite needs {named}, not installed: "
                                     "pip install -r requirements-distracting.txt (docs/benchmarks.md)"]
     with pytest.raises(ImportError, match=r"^the Distracting Control Suite needs distracting-control.*"
                                           r"pip install -r requirements-distracting.txt"):
@@ -178,7 +189,10 @@ def test_a_python_without_the_package_lists_the_tasks_and_refuses_them_in_one_li
     lines = result.stdout.splitlines()
     assert "CLI 2" in lines and "TASKS 20 distracting" in lines and "CLEAN" in lines
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
-    assert errors == ["error: the Distracting Control Suite needs distracting-control, not installed: "
+    # the blocked package, and whichever of the extra's other modules this machine lacks too
+    named = ["distracting-control"] + [pip for module, pip in distracting._MODULES.items()
+                                       if module != "distracting_control" and importlib.util.find_spec(module) is None]
+    assert errors == [f"error: the Distracting Control Suite needs {', '.join(named)}, not installed: "
                       "pip install -r requirements-distracting.txt (docs/benchmarks.md)"]
     assert any(line.startswith("IMPORT the Distracting Control Suite needs") for line in lines)
 
