@@ -48,11 +48,13 @@ MODEL_FIELDS = ("deter", "hidden", "stoch", "classes", "blocks", "depth", "units
 # win). `paper` is the paper's protocol (the defaults); `cpu` learns a DMC pixel task visibly in
 # one to two hours on two CPU cores; `smoke` runs the whole loop (collection, updates, evaluation,
 # checkpoint) in about two minutes. Neither `cpu` nor `smoke` is a setting of the paper
-# (docs/results.md: what they change and what they learn).
+# (docs/results.md: what they change and what they learn). `cpu` keeps DreamerPro's prototype
+# freeze at the paper's share of a run (10,000 of 252,500 updates, 4 %; a 20k-40k-frame cpu run
+# makes 1,250-2,500 updates): 100 updates, not the 10,000 that would outlast the whole run.
 RECIPES = {
     "paper": {},
     "cpu": dict(size="small", steps=20_000, envs=4, train_ratio=64, batch_length=32, lr=3e-4, warmup=100,
-                eval_every=5_000, replay_capacity=100_000, threads=1),
+                eval_every=5_000, replay_capacity=100_000, pro_freeze=100, threads=1),
     "smoke": dict(size="debug", steps=1_000, envs=1, train_ratio=32, batch_size=8, batch_length=16, warmup=10,
                   eval_every=1_000, eval_episodes=1, log_every=250, replay_capacity=5_000, video_every=0, threads=1),
 }

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from suites import distracting
+import train
 from tools import experiments, sweep
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -121,11 +122,10 @@ def test_dry_run_at_the_cpu_scale_lists_the_table_and_prints_what_differs(name, 
         folders = [Path(line[line.index("--logdir") + 1]).relative_to(root / "cpu").parts for line in words]
         assert all(owner in earlier_or_same(name) for owner, *_ in folders)
         assert {arm for owner, arm, *_ in folders if owner == name} <= set(arms)
-        # 20,000 frames at 16 frames an update: the official 10,000-update freeze outlasts the run
-        frozen = "DreamerPro's prototypes stay frozen for the whole run: --pro-freeze 10,000 updates"
-        assert (f"{frozen} (the official setting) against the run's {frames // 16:,} (the paper's runs: frozen for "
-                f"the first 10,000 of 252,500)" in err) == any(experiments.ARMS[arm][1][1] == "dreamerpro"
-                                                                for arm in arms)
+        # the cpu recipe's 100-update prototype freeze, the paper's 4 %, is shown; it ends inside the run
+        pro = any(experiments.ARMS[arm][1][1] == "dreamerpro" for arm in arms)
+        assert ("pro_freeze 100 (paper 10000)" in err) == pro
+        assert "prototypes stay frozen for the whole run" not in err
     if name == "speed":
         assert " --size small " in lines[0] and "bench.py --size small" in err
 
@@ -268,6 +268,17 @@ def test_recipe_differences_come_from_train_py_s_parser():
     assert experiments.recipe_differences(grid, FakeTrain) == [
         "train.py settings of --recipe cpu --eval-every 10000 --eval-episodes 5: eval_episodes 5 (paper 10), "
         "size small (paper 12M), lr 0.0003 (paper 4e-05)"]
+
+
+def test_a_prototype_freeze_that_outlasts_the_run_is_a_note(monkeypatch):
+    # the official 10,000-update freeze on a 20,000-frame cpu run (16 frames an update: 1,250 updates)
+    monkeypatch.setattr(experiments, "CPU_TRAIN_FLAGS", (*experiments.CPU_TRAIN_FLAGS, "--pro-freeze", "10000"))
+    lines = experiments.recipe_differences(experiments.make_grid("augmentation", "cpu"), train)
+    assert lines[-1] == ("DreamerPro's prototypes stay frozen for the whole run: --pro-freeze 10,000 updates (the "
+                         "official setting) against the run's 1,250 (the paper's runs: frozen for the first 10,000 "
+                         "of 252,500)")
+    grid = experiments.make_grid("augmentation", "cpu", arms="r2")
+    assert not any("frozen" in line for line in experiments.recipe_differences(grid, train))
 
 
 # ------------------------------------------------------------------------------------ launching

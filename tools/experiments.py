@@ -362,9 +362,11 @@ def recipe_differences(grid: Grid, train) -> list:
         e = grid.experiment
         paper = train.parse_args(["--task", grid.tasks[0], *train_flags("paper", arm, e.paper_frames, (), e.paper_flags)])
         cpu = train.parse_args(["--task", grid.tasks[0], *train_flags("cpu", arm, grid.frames)])
+        unused = ("steps", "recipe") + (() if cpu.rep_loss == "dreamerpro" else  # DreamerPro's own settings
+                                        tuple(f.name for f in dataclasses.fields(cpu) if f.name.startswith("pro_")))
         changed = tuple((item.name, getattr(paper, item.name), getattr(cpu, item.name))
                         for item in dataclasses.fields(paper)
-                        if item.name not in ("steps", "recipe") and getattr(paper, item.name) != getattr(cpu, item.name))
+                        if item.name not in unused and getattr(paper, item.name) != getattr(cpu, item.name))
         seen.setdefault(changed, []).append(arm)
         if cpu.rep_loss == "dreamerpro" and cpu.pro_freeze >= run_updates(cpu) and not notes:
             notes.append(f"DreamerPro's prototypes stay frozen for the whole run: --pro-freeze {cpu.pro_freeze:,} "
