@@ -242,7 +242,7 @@ def train(cfg: Config) -> dict:
             return {}
         agent, replay, p = run.agent, run.replay, run.progress
         obs, state = run.obs, agent.initial_state(cfg.envs, run.device)
-        frames_per_update = cfg.batch_size * cfg.batch_length * cfg.action_repeat / cfg.train_ratio
+        frames_per_update = frames_per_update_of(cfg)
         while True:
             # Evaluate the greedy policy at frame 0, every eval_every frames and at the end; checkpoint.
             if run.evaluation_due():
@@ -266,6 +266,11 @@ def train(cfg: Config) -> dict:
                         replay.write_latents(sample, stoch, deter)  # fresh context latents
             obs = run.train_envs.step(action.cpu().numpy())
         return run.result
+
+
+def frames_per_update_of(cfg: Config) -> float:
+    """Frames collected per update: B·T·repeat / train_ratio (the train ratio counts replayed steps)."""
+    return cfg.batch_size * cfg.batch_length * cfg.action_repeat / cfg.train_ratio
 
 
 def updates_due(progress, frames_per_update: float, pretrain: int = 0) -> int:

@@ -368,10 +368,11 @@ def recipe_differences(grid: Grid, train) -> list:
                         for item in dataclasses.fields(paper)
                         if item.name not in unused and getattr(paper, item.name) != getattr(cpu, item.name))
         seen.setdefault(changed, []).append(arm)
-        if cpu.rep_loss == "dreamerpro" and cpu.pro_freeze >= run_updates(cpu) and not notes:
+        if cpu.rep_loss == "dreamerpro" and cpu.pro_freeze >= run_updates(train, cpu) and not notes:
+            official = " (the official setting)" if cpu.pro_freeze == paper.pro_freeze else ""
             notes.append(f"DreamerPro's prototypes stay frozen for the whole run: --pro-freeze {cpu.pro_freeze:,} "
-                         f"updates (the official setting) against the run's {run_updates(cpu):,} (the paper's runs: "
-                         f"frozen for the first {paper.pro_freeze:,} of {run_updates(paper):,})")
+                         f"updates{official} against the run's {run_updates(train, cpu):,} (the paper's runs: "
+                         f"frozen for the first {paper.pro_freeze:,} of {run_updates(train, paper):,})")
     for changed, arms in seen.items():
         who = "" if len(seen) == 1 else f" ({', '.join(arms)})"
         text = ", ".join(f"{name} {value!s} (paper {old!s})" for name, old, value in changed) or "none"
@@ -379,9 +380,9 @@ def recipe_differences(grid: Grid, train) -> list:
     return lines + notes
 
 
-def run_updates(cfg) -> int:
-    """The updates of a whole run of ``cfg``: one per B·T·repeat / train_ratio frames (train.updates_due)."""
-    return int(cfg.steps * cfg.train_ratio / (cfg.batch_size * cfg.batch_length * cfg.action_repeat))
+def run_updates(train, cfg) -> int:
+    """The updates of a whole run of ``cfg``: one per train.frames_per_update_of(cfg) frames."""
+    return int(cfg.steps / train.frames_per_update_of(cfg))
 
 
 def differences(grid: Grid, extra: list) -> list:
