@@ -152,12 +152,12 @@ def check(distraction: Distraction) -> None:
                          f"{needed} (<video>/<frame>.jpg, as DAVIS 2017's JPEGImages/480p)")
 
 
-FLAGS = {"distraction": "color,camera", "distraction_difficulty": "easy",  # train.Config's fields
+FLAGS = {"distraction": "color,camera", "distraction_difficulty": "easy",  # config.Config's fields
          "distraction_dynamic": False, "distraction_videos": ""}  # of this suite, their defaults
 
 
 def from_config(cfg, evaluation: tuple | None = None) -> Distraction:
-    """The ``Distraction`` of train.py's Config (its ``--distraction*`` flags)."""
+    """The ``Distraction`` of config.Config (its ``--distraction*`` flags)."""
     return Distraction(types=parse_types(cfg.distraction), difficulty=cfg.distraction_difficulty,
                        dynamic=bool(cfg.distraction_dynamic), videos=cfg.distraction_videos,
                        evaluation=evaluation)

@@ -1,4 +1,4 @@
-"""train.Config is the one hyperparameter sheet: the model modules' own defaults equal it, every
+"""config.Config is the one hyperparameter sheet: the model modules' own defaults equal it, every
 field is a --flag whose help shows its default, and build_agent hands every number down."""
 
 import dataclasses
@@ -7,6 +7,7 @@ import inspect
 import pytest
 import torch
 
+import config
 import train
 from agent import LOSS_SCALES, Agent
 from baselines.augment import random_shift
@@ -17,7 +18,7 @@ from optim import LaProp, clip_grad_agc_, warmup_lr
 from rssm import RSSM
 from world_model import WorldModel
 
-CFG = train.Config()
+CFG = config.Config()
 
 
 def defaults(function) -> dict:
@@ -27,7 +28,7 @@ def defaults(function) -> dict:
 
 def test_module_defaults_equal_the_config():
     world_model = defaults(WorldModel.__init__)
-    for name in ("unimix", "free_nats", "r2_lambda", "bins", "rep_loss", *train.MODEL_FIELDS):
+    for name in ("unimix", "free_nats", "r2_lambda", "bins", "rep_loss", *config.MODEL_FIELDS):
         assert world_model[name] == getattr(CFG, name), name
     rssm = defaults(RSSM.__init__)
     for name in ("deter", "hidden", "stoch", "classes", "blocks", "unimix"):
@@ -59,26 +60,26 @@ def test_module_defaults_equal_the_config():
         (CFG.pro_prototypes, CFG.pro_dim, CFG.pro_temperature, CFG.pro_sinkhorn_eps, CFG.pro_sinkhorn_iters,
          CFG.pro_ema, CFG.pro_freeze, CFG.shift_pad)
     assert LOSS_SCALES == {name: getattr(CFG, f"scale_{name}") for name in LOSS_SCALES}
-    assert train.SIZES[CFG.size] == {name: getattr(CFG, name) for name in train.MODEL_FIELDS}
+    assert config.SIZES[CFG.size] == {name: getattr(CFG, name) for name in config.MODEL_FIELDS}
 
 
 def test_every_field_is_a_flag_whose_help_shows_its_default(capsys):
     with pytest.raises(SystemExit):
-        train.parse_args(["--help"])
+        config.parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
-    for item in dataclasses.fields(train.Config):
+    for item in dataclasses.fields(config.Config):
         flag = "--" + item.name.replace("_", "-")
         assert flag in text, flag
         explained = "default" in item.metadata["help"]  # e.g. --amp, --logdir: the help says it in words
-        if item.name not in train.MODEL_FIELDS and item.default is not False and not explained:
+        if item.name not in config.MODEL_FIELDS and item.default is not False and not explained:
             assert f"(default {item.default})" in text, item.name
-    cfg = train.parse_args(["--scale-r2", "0.1", "--discount-horizon", "100", "--no-fast", "--beta1", "0.5"])
+    cfg = config.parse_args(["--scale-r2", "0.1", "--discount-horizon", "100", "--no-fast", "--beta1", "0.5"])
     assert (cfg.scale_r2, cfg.discount_horizon, cfg.fast, cfg.beta1) == (0.1, 100.0, False, 0.5)
 
 
 def test_build_agent_hands_every_number_to_the_modules():
     """Non-default values of the sheet reach the modules (an ablation is one flag away)."""
-    cfg = train.Config(size="debug", **train.SIZES["debug"], unimix=0.02, free_nats=0.5, r2_lambda=1e-3,
+    cfg = config.Config(size="debug", **config.SIZES["debug"], unimix=0.02, free_nats=0.5, r2_lambda=1e-3,
                        scale_r2=0.1, scale_repval=0.2, horizon=7, discount_horizon=100.0, return_lambda=0.9,
                        entropy=1e-3, slow_critic_fraction=0.05, slow_critic_every=2, return_low=0.1,
                        return_high=0.9, return_decay=0.9, lr=1e-4, beta1=0.8, beta2=0.99, eps=1e-8, agc=0.5,
