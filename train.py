@@ -131,8 +131,8 @@ def updates_due(progress, frames_per_update: float, pretrain: int = 0) -> int:
 
 
 def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: int = 0) -> dict | None:
-    r"""Mean return (and Meta-World success rate, and the env's ``log_*`` statistics at each
-    episode's end) of the greedy policy over ``episodes`` (paper §4).
+    r"""Mean return (its standard deviation over the episodes, the Meta-World success rate, and the
+    env's ``log_*`` statistics at each episode's end) of the greedy policy over ``episodes`` (paper §4).
 
     Runs rounds of one episode per env; after its first is_last an env's later data is ignored.
     (Env i of n plays episodes i, n + i, …: the Distracting Control Suite's evaluation envs give
@@ -175,7 +175,8 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
         successes += success[:take].tolist()
         for key in stats:
             stats[key] += final[key][:take].tolist()
-    result = {"eval/return": float(np.mean(returns)), "eval/length": float(np.mean(lengths)),
+    result = {"eval/return": float(np.mean(returns)), "eval/return_std": float(np.std(returns)),
+              "eval/length": float(np.mean(lengths)),
               **{f"eval/{key}": float(np.mean(values)) for key, values in stats.items()}}
     if "success" in obs:
         result["eval/success"] = float(np.mean(successes))

@@ -288,6 +288,47 @@ def test_evaluation_envs_waste_no_episode_where_a_count_allows():
                 assert n * rounds == episodes, (episodes, envs, n)
 
 
+class RoundsVector:
+    """Two fake envs: in round r (the r-th reset) env j's episode lasts j + 2 steps of reward
+    10 r + j + 1 each, and keeps paying after its is_last (which evaluate must ignore)."""
+
+    num_envs = 2
+
+    def __init__(self):
+        self.round, self.t = -1, 0
+
+    def _obs(self, reward, last):
+        return {"reward": np.asarray(reward, np.float32), "is_first": np.array([self.t == 0] * 2),
+                "is_last": np.asarray(last), "is_terminal": np.zeros(2, bool)}
+
+    def reset(self):
+        self.round, self.t = self.round + 1, 0
+        return self._obs([0, 0], [False, False])
+
+    def step(self, action):
+        self.t += 1
+        return self._obs([10 * self.round + j + 1 for j in range(2)], [self.t == j + 2 for j in range(2)])
+
+
+class StillAgent:
+    def initial_state(self, count, device):
+        return None
+
+    def act(self, obs, state, explore):
+        return torch.zeros(len(obs["reward"]), 1), state
+
+
+def test_evaluate_reports_the_mean_and_std_of_the_episodes_it_keeps():
+    """5 episodes on 2 envs: 3 rounds, of which the last keeps env 0's episode only; rewards after
+    an episode's is_last do not count."""
+    result = train.evaluate(StillAgent(), RoundsVector(), 5, torch.device("cpu"))
+    kept = [(j + 2) * (10 * r + j + 1) for r in range(3) for j in range(2)][:5]  # 2, 6, 22, 36, 42
+    lengths = [j + 2 for r in range(3) for j in range(2)][:5]
+    assert result["eval/return"] == pytest.approx(np.mean(kept))
+    assert result["eval/return_std"] == pytest.approx(np.sqrt(np.mean((np.array(kept) - np.mean(kept)) ** 2)))
+    assert result["eval/length"] == pytest.approx(np.mean(lengths))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("task, suite", [("atari_pong", "atari"), ("crafter_reward", "crafter"),
                                          ("memorymaze_9x9", "memory_maze")])

@@ -199,7 +199,8 @@ def check_out(out, run_path: Path, suffixes=PICTURES, option: str = "--out") -> 
     out = Path(out)
     if out.suffix.lower() not in suffixes:
         names = [suffix for suffix in suffixes if suffix != ".jpeg"]
-        raise ToolError(f"{option} {out}: give a {', '.join(names[:-1])} or {names[-1]} file")
+        kinds = names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+        raise ToolError(f"{option} {out}: give a {kinds} file")
     run_real, out_real = run_path.resolve(), out.resolve()
     if out_real == run_real or run_real in out_real.parents:
         raise ToolError(f"{option} {out} lies inside the run folder {run_path}: the tools never write there")
