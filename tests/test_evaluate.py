@@ -37,6 +37,12 @@ def test_evaluate_a_tiny_run_on_more_episodes(tmp_path):
     again = tool(run, "--episodes", "6", "--envs", "2", "--seed", "7")
     assert again.returncode == 0 and "(env seed 7)" in again.stdout, again.stderr[-2000:]
     assert folder_digest(run) == before  # the run folder is only read
+    # --save writes the numbers into the run folder as evaluation.json, and nothing else there.
+    saved = tool(run, "--episodes", "6", "--envs", "2", "--save")
+    assert saved.returncode == 0, saved.stderr[-2000:]
+    assert json.loads((run / "evaluation.json").read_text()) == row
+    (run / "evaluation.json").unlink()
+    assert folder_digest(run) == before
 
 
 def test_bad_input_gives_one_line_errors(tmp_path):

@@ -422,6 +422,28 @@ def test_report_shows_the_collapse_monitor_of_each_arm(capsys, tmp_path):
     assert (tmp_path / "cpu" / "augmentation" / "report" / "augmentation_monitor.png").stat().st_size > 10_000
 
 
+def test_a_re_evaluation_of_the_final_checkpoint_replaces_the_logged_final_score(capsys, tmp_path):
+    """evaluation.json (tools/evaluate.py --save) at the final frame replaces that evaluation; one
+    of a frame the run never logged (the checkpoint moved on) is ignored; the report names them."""
+    tasks, frames, arms = experiments.CPU["dmc"]
+    task = tasks[0]
+    for seed, (logged, evaluated_at) in zip(experiments.CPU_SEEDS, ((0.0, frames), (100.0, frames - 1), (300.0, None))):
+        folder = Path(experiments.run_folder(str(tmp_path), "cpu", "dmc", "r2", task, seed))
+        make_run(folder, task, "r2", {0: 0.0, frames: logged})
+        if evaluated_at is not None:
+            (folder / "evaluation.json").write_text(json.dumps(
+                {"frames": evaluated_at, "episodes": 20, "return": 500.0, "success": None}))
+    code, lines, err = run(capsys, "report", "dmc", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
+    assert code == 0, err
+    text = "\n".join(lines)
+    assert f"| {task} | 300 [100, 500] (3/3) |" in text  # 500 (re-evaluated), 100, 300
+    assert f"1 of the 3 runs (r2 {task} seed {experiments.CPU_SEEDS[0]}) scored at their final checkpoint by 20 " \
+           "fresh greedy episodes" in text
+    (folder / "evaluation.json").write_text("{\"frames\": 1}")
+    code, _, err = run(capsys, "report", "dmc", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
+    assert code == 2 and "not a tools/evaluate.py evaluation" in err and len(err.splitlines()) == 1
+
+
 def test_report_counts_runs_and_leaves_out_runs_of_another_agent(capsys, tmp_path):
     tasks, frames, arms = experiments.CPU["metaworld"]
     folder = Path(experiments.run_folder(str(tmp_path), "cpu", "metaworld", arms[0], tasks[0], 0))

@@ -2,8 +2,10 @@
 
 A run folder is what ``python train.py --logdir DIR`` leaves behind (README, "Train"):
 ``config.json`` (the run's ``train.Config`` as a dict) and ``metrics.jsonl`` (one JSON object a
-line, ``{"step": <frames>, ...}``), a run in progress with a partial ``metrics.jsonl``. The
-helpers here only read run folders; no tool changes the runs it reads.
+line, ``{"step": <frames>, ...}``), a run in progress with a partial ``metrics.jsonl``, and
+maybe ``evaluation.json``, the final checkpoint evaluated again on more episodes
+(``tools/evaluate.py --save``). The helpers here only read run folders; no tool changes what a
+run wrote.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent  # the repository root (tools/..)
 
 CONFIG, METRICS = "config.json", "metrics.jsonl"
+EVALUATION = "evaluation.json"  # tools/evaluate.py --save: the checkpoint's re-evaluation
 
 
 class ToolError(Exception):
@@ -127,6 +130,23 @@ def read_metrics(run: Path) -> list[dict]:
             continue
         records.append(record)
     return records
+
+
+def read_evaluation(run: Path) -> dict | None:
+    """The run's ``evaluation.json`` (``tools/evaluate.py --save``) as a dict, None when there is
+    none. It holds at least ``frames`` (the checkpoint's frame), ``episodes``, ``return`` and
+    ``success`` (Meta-World; else null)."""
+    path = run / EVALUATION
+    if not path.is_file():
+        return None
+    try:
+        evaluation = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ToolError(f"{path}: not readable as JSON ({exc})") from None
+    if not isinstance(evaluation, dict) or not all(key in evaluation for key in ("frames", "episodes", "return")):
+        raise ToolError(f"{path}: not a tools/evaluate.py evaluation (needs frames, episodes, return); "
+                        f"write it again with `python tools/evaluate.py {run} --save`")
+    return evaluation
 
 
 def last_eval_step(run: Path) -> int | None:

@@ -1,6 +1,6 @@
 r"""Evaluate a run's checkpoint again, on more episodes than its training evaluations played.
 
-    python tools/evaluate.py RUN_DIR [RUN_DIR ...] [--episodes 20] [--envs 4] [--seed S] [--json FILE]
+    python tools/evaluate.py RUN_DIR [RUN_DIR ...] [--episodes 20] [--envs 4] [--seed S] [--json FILE] [--save]
 
 A training run evaluates its greedy policy (the mode of π on the filtering posterior, paper §4;
 ``train.evaluate``) on a few episodes (10 in the paper's runs, 5 in the cpu recipe's), so one
@@ -11,7 +11,10 @@ standard deviation over the episodes and a 95 % interval for the mean (mean ± 1
 normal approximation), beside the run's last logged evaluation. Meta-World runs also get their
 success rate. The checkpoint is the run's last (written at each evaluation), so a finished run
 is evaluated as it ended. ``--json`` writes the numbers as a list of objects, one per run.
-The tool only reads the run folders.
+``--save`` writes each run's numbers into its own folder as ``evaluation.json``, where
+``tools/experiments.py report`` takes them in place of the run's logged evaluation at that frame
+(on a task whose episodes score near 0 or near 1000, such as reacher_easy, five episodes cannot
+tell agents apart). Nothing else in a run folder is written.
 """
 
 from __future__ import annotations
@@ -91,6 +94,9 @@ def build_parser():
                         help=f"seed of env 0 (env i: seed + i; default the run's seed + {UNPLAYED_SEEDS:,})")
     parser.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N or auto")
     parser.add_argument("--json", default=None, help="also write the numbers to this .json file")
+    parser.add_argument("--save", action="store_true",
+                        help=f"also write each run's numbers to RUN_DIR/{_common.EVALUATION} "
+                             "(tools/experiments.py report uses them as the run's final score)")
     return parser
 
 
@@ -107,6 +113,9 @@ def main(argv=None) -> int:
     for path in paths:
         rows.append(evaluate_run(path, args.episodes, args.envs, args.seed, args.device))
         print(summary(rows[-1]), flush=True)
+        if args.save:
+            (path / _common.EVALUATION).write_text(json.dumps(rows[-1], indent=1) + "\n")
+            print(f"wrote {path / _common.EVALUATION}")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(rows, indent=1) + "\n")

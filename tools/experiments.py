@@ -53,7 +53,8 @@ and min–max band) and ``EXPERIMENT_intervals.png`` (aggregates with 95 % CIs) 
 ``ROOT/SCALE/EXPERIMENT/report`` (``--out``), and prints the markdown. The aggregates are
 ``tools/aggregate.py``'s (Agarwal et al. 2021: final normalised score per run, IQM, mean,
 median, optimality gap with stratified-bootstrap intervals, probability of improvement), per
-suite.
+suite. A run whose folder holds ``evaluation.json`` (``tools/evaluate.py RUN --save``: its final
+checkpoint on more greedy episodes) is scored by it at that frame; the report names those runs.
 """
 
 from __future__ import annotations
@@ -508,6 +509,7 @@ class RunResult:
     points: dict  # {frame: raw score} of its evaluations
     final: float | None  # raw final score (None: unfinished)
     monitors: dict = dataclasses.field(default_factory=dict)  # {MONITORS key: {frame: value}}
+    reevaluated: int | None = None  # episodes of its evaluation.json, when that replaced a logged evaluation
 
 
 def arm_settings(arm: str) -> dict:
@@ -534,10 +536,25 @@ def read_results(grid: Grid, root: str, last: int) -> tuple:
             continue
         records = _common.read_metrics(path)
         points = plot.seed_points(records, aggregate.score_key(task))
+        episodes = reevaluate(points, _common.read_evaluation(path), task)
         monitors = {key: plot.seed_points(records, key) for key in MONITORS}
         results.append(RunResult(arm, task, seed, path, points, aggregate.final_score(points, grid.frames, last),
-                                 {key: values for key, values in monitors.items() if values}))
+                                 {key: values for key, values in monitors.items() if values}, episodes))
     return results, len(jobs)
+
+
+def reevaluate(points: dict, evaluation: dict | None, task: str) -> int | None:
+    """Put a run's re-evaluation (its evaluation.json, ``tools/evaluate.py --save``) in place of
+    the logged evaluation at the same frame, in ``points`` ({frame: score}); returns its number of
+    episodes, or None when there is none or the run has no logged evaluation at that frame (the
+    checkpoint has moved on since: the file is stale and ignored)."""
+    if evaluation is None or evaluation["frames"] not in points:
+        return None
+    score = evaluation["success"] if aggregate.score_key(task) == "eval/success" else evaluation["return"]
+    if score is None:
+        return None
+    points[evaluation["frames"]] = float(score)
+    return int(evaluation["episodes"])
 
 
 def suites_of(tasks: list) -> dict:
@@ -575,8 +592,9 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
              f"{sum(result.final is not None for result in results)} finished "
              f"(an evaluation at ≥ {grid.frames:,} frames). Final score of a run: the mean of its last {args.last} "
              f"evaluation(s) up to the first at ≥ {grid.frames:,} frames, normalised (DMC return / 1000, "
-             f"Meta-World success rate); unfinished runs are left out of the aggregates. Intervals: 95 % "
-             f"stratified bootstrap ({args.reps:,} replicates, seed {args.seed}); tools/aggregate.py.", ""]
+             f"Meta-World success rate){reevaluated_text(results)}; unfinished runs are left out of the "
+             f"aggregates. Intervals: 95 % stratified bootstrap ({args.reps:,} replicates, seed {args.seed}); "
+             f"tools/aggregate.py.", ""]
     if grid.scale == "cpu":
         lines += ["Differences from the paper: " + "; ".join(differences(grid, [])) + ".", ""]
     summaries = {}
@@ -634,6 +652,19 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
         aggregate.save(aggregate.monitor_figure(monitor_panels, labels, args.columns), monitor)
         lines += [f"![the collapse monitor over training: mean over seeds and min–max band]({monitor.name})", ""]
     return "\n".join(lines)
+
+
+def reevaluated_text(results: list) -> str:
+    """"; the final checkpoints of N runs (ARM TASK seed S, ...) evaluated again on E episodes
+    ...", or "" when no run has an evaluation.json in use."""
+    runs = [r for r in results if r.reevaluated is not None]
+    if not runs:
+        return ""
+    counts = sorted({r.reevaluated for r in runs})
+    names = ", ".join(f"{r.arm} {r.task} seed {r.seed}" for r in runs)
+    return (f"; {len(runs)} of the {len(results)} runs ({names}) scored at their final checkpoint by "
+            f"{'/'.join(map(str, counts))} fresh greedy episodes instead of the logged evaluation "
+            f"(tools/evaluate.py --save, the runs' evaluation.json)")
 
 
 def shared_text(results: list, folder: str) -> str:
