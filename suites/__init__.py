@@ -1,8 +1,8 @@
 r"""The benchmark suites behind ``envs.make_env``, and what every suite shares.
 
-``suites/metaworld.py`` holds Meta-World MT1 (paper §4), ``suites/dmc_subtle.py`` the edits that
-make DMC-Subtle from DMC, ``suites/synthetic.py`` the synthetic test task; DMC lives in
-``envs.py`` itself. Shared here: the bool keys of the
+``suites/dmc.py`` holds DeepMind Control (paper §4), ``suites/dmc_subtle.py`` the edits that
+make DMC-Subtle from DMC, ``suites/metaworld.py`` Meta-World MT1, ``suites/synthetic.py`` the
+synthetic test task (the other suites name themselves). Shared here: the bool keys of the
 observation format (documented in ``envs``), the checks of the arguments every env takes, the
 import of a MuJoCo suite after the GL backend is chosen, and a numpy fix for dm_control.
 """

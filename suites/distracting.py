@@ -4,7 +4,7 @@ distractions, an optional extra (``pip install -r requirements-distracting.txt``
 The paper's limitations leave it for future work: augmentation may still help under camera
 jitter or strong visual distraction, where redundancy reduction alone has no pixel-level prior.
 The tasks are ``dcs_<DMC task>`` (``envs.TASKS["distracting"]``: the paper's 20 DMC tasks); each is
-``envs.DMCEnv`` (same physics, camera, action repeat, rewards and images) on the environment that
+``suites.dmc.DMCEnv`` (same physics, camera, action repeat, rewards and images) on the environment that
 the suite's own package, ``distracting_control.suite.load``, builds: its distraction wrappers
 change the model's colours, the camera pose in the physics data and the skybox texture before
 each frame is rendered. What each difficulty changes, its cost and the DAVIS download:
@@ -272,7 +272,7 @@ class EpisodeSeeds:
     r"""The package's environment whose distractions are drawn, at each reset, from a seed given
     per episode: ``seed_of(reset index)`` → seed, or None to keep drawing from the stream the
     environment was built with. Everything else is the package's environment (attributes pass
-    through), so ``envs.DMCEnv`` uses it as it uses a dm_control environment.
+    through), so ``suites.dmc.DMCEnv`` uses it as it uses a dm_control environment.
 
     Reseeding sets the random state of each of the package's distraction wrappers to a fresh
     ``RandomState(seed)``: what ``suite.load(distraction_seed=seed)`` gives them, so episode k
@@ -312,7 +312,7 @@ class EpisodeSeeds:
 def load(domain: str, task: str, seed: int, distraction: Distraction, camera: int):
     """The package's ``suite.load`` of (domain, task) with the distraction settings, the task
     seeded ``seed`` and the distractions seeded as in the module docstring; no pixel wrapper
-    (``envs.DMCEnv`` renders camera ``camera`` itself, after the distractions were applied).
+    (``suites.dmc.DMCEnv`` renders camera ``camera`` itself, after the distractions were applied).
 
     Raises:
         ImportError: the extra is not installed (one line).

@@ -2,7 +2,7 @@ r"""DMC-Subtle (paper §4): five DMC tasks whose task-critical object is shrunk.
 
 The paper's benchmark for small, task-relevant objects: the ball and string of ball_in_cup, the
 pole of cartpole, the target of finger turn and of reacher, the target and the mass of
-point_mass. ``envs.DMCEnv`` builds these tasks through ``load_subtle``; the names are listed in
+point_mass. ``suites.dmc.DMCEnv`` builds these tasks through ``load_subtle``; the names are listed in
 ``envs.TASKS["dmc_subtle"]``.
 """
 

@@ -15,6 +15,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import envs  # noqa: E402
+from suites import dmc  # noqa: E402
 
 ALL_PAPER_TASKS = envs.TASKS["dmc"] + envs.TASKS["dmc_subtle"] + envs.TASKS["metaworld"]
 
@@ -66,12 +67,12 @@ def test_task_lists_have_the_papers_counts():
 
 def test_dmc_names_are_parsed_with_the_suite_list():
     """domain_task names split by dm_control's task list, not at the first underscore."""
-    assert envs._parse_dmc_name("ball_in_cup_catch") == ("ball_in_cup", "catch")
-    assert envs._parse_dmc_name("finger_turn_hard") == ("finger", "turn_hard")
-    assert envs._parse_dmc_name("cartpole_balance_sparse") == ("cartpole", "balance_sparse")
-    assert envs._parse_dmc_name("cartpole_two_poles") == ("cartpole", "two_poles")
-    assert envs._parse_dmc_name("point_mass_easy") == ("point_mass", "easy")
-    assert envs._parse_dmc_name("walker_fly") is None
+    assert dmc.parse_name("ball_in_cup_catch") == ("ball_in_cup", "catch")
+    assert dmc.parse_name("finger_turn_hard") == ("finger", "turn_hard")
+    assert dmc.parse_name("cartpole_balance_sparse") == ("cartpole", "balance_sparse")
+    assert dmc.parse_name("cartpole_two_poles") == ("cartpole", "two_poles")
+    assert dmc.parse_name("point_mass_easy") == ("point_mass", "easy")
+    assert dmc.parse_name("walker_fly") is None
     assert envs.check_task("hopper_stand") == "dmc"  # suite task outside the list works too
 
 
