@@ -391,6 +391,20 @@ def test_report_of_fake_runs_writes_the_table_and_the_figures(capsys, tmp_path):
     assert f"| {tasks[0]} | 600 [500, 700] (3/3) | 200 [100, 300] (3/3) |" in text
     assert f"| {tasks[1]} | 850 [800, 900] (2/3) | 450 [400, 500] (2/3) |" in text
     assert "11 started, 10 finished" in text  # started: 3 + 2 + 3 + 3
+    assert "on different tasks" not in text  # both arms have finished runs on both tasks
+
+
+def test_report_warns_when_the_arms_aggregate_over_different_tasks(capsys, tmp_path):
+    tasks, frames, arms = experiments.CPU["dmc"]
+    for arm, task in (("r2", tasks[0]), ("r2", tasks[1]), ("dreamer", tasks[0])):
+        folder = Path(experiments.run_folder(str(tmp_path), "cpu", "dmc", arm, task, 0))
+        make_run(folder, task, arm, {0: 0.0, frames: 500.0})
+    folder = Path(experiments.run_folder(str(tmp_path), "cpu", "dmc", "dreamer", tasks[1], 0))
+    make_run(folder, tasks[1], "dreamer", {0: 0.0})  # started, unfinished: not scored
+    code, lines, err = run(capsys, "report", "dmc", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
+    assert code == 0, err
+    assert (f"The arms' finished runs are on different tasks (R2-Dreamer: {tasks[0]}, {tasks[1]}; "
+            f"DreamerV3 (decoder): {tasks[0]})") in "\n".join(lines)
 
 
 def test_report_shows_the_collapse_monitor_of_each_arm(capsys, tmp_path):

@@ -614,6 +614,7 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
             cells = [summary[arm][metric].text() if arm in summary else "—" for metric in aggregate.METRICS]
             rows.append([labels[arm], counted, f"{tasks_with}/{len(tasks)}", *cells])
         lines += [aggregate.markdown_table(["agent", "runs", "tasks", *aggregate.METRICS], rows), ""]
+        lines += uneven_tasks_lines(scores, labels)
         better = aggregate.improvements(scores, pairs, args.reps, args.seed, args.confidence)
         if pairs:
             lines += ["Probability of improvement P(X > Y), 95 % CI:", ""]
@@ -652,6 +653,19 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
         aggregate.save(aggregate.monitor_figure(monitor_panels, labels, args.columns), monitor)
         lines += [f"![the collapse monitor over training: mean over seeds and min–max band]({monitor.name})", ""]
     return "\n".join(lines)
+
+
+def uneven_tasks_lines(scores: dict, labels: dict) -> list:
+    """A warning under the aggregate table when the arms with finished runs have them on
+    different tasks (their aggregates then average over different tasks); [] otherwise."""
+    scored = {arm: [task for task, values in tasks.items() if values] for arm, tasks in scores.items()}
+    scored = {arm: tasks for arm, tasks in scored.items() if tasks}
+    if len({tuple(tasks) for tasks in scored.values()}) <= 1:
+        return []
+    each = "; ".join(f"{labels[arm]}: {', '.join(tasks)}" for arm, tasks in scored.items())
+    return [f"The arms' finished runs are on different tasks ({each}), so these aggregates average "
+            "over different tasks and are not comparable between arms yet; compare the arms task by "
+            "task below, or by P(X > Y), which counts only the tasks both have.", ""]
 
 
 def reevaluated_text(results: list) -> str:
