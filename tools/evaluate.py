@@ -6,9 +6,10 @@ A training run evaluates its greedy policy (the mode of π on the filtering post
 ``train.evaluate``) on a few episodes (10 in the paper's runs, 5 in the cpu recipe's), so one
 evaluation's mean carries the spread of its episodes. This tool replays the same evaluation
 from the run's checkpoint on ``--episodes`` episodes in envs seeded from ``--seed`` (by default
-seeds the run never played, its seed + 1,000,000), and prints for each run the mean return, its
-standard deviation over the episodes and a 95 % interval for the mean (mean ± 1.96·std/√n, a
-normal approximation), beside the run's last logged evaluation. Meta-World runs also get their
+seeds the run never played, its seed + 1,000,000; torch's generator, which draws the filtering
+posterior's latent samples, is seeded with the same number, so a rerun repeats the numbers), and
+prints for each run the mean return, its standard deviation over the episodes and a 95 %
+interval for the mean (mean ± 1.96·std/√n, a normal approximation), beside the run's last logged evaluation. Meta-World runs also get their
 success rate. The checkpoint is the run's last (written at each evaluation), so a finished run
 is evaluated as it ended. ``--json`` writes the numbers as a list of objects, one per run.
 ``--save`` writes each run's numbers into its own folder as ``evaluation.json``, where
@@ -54,6 +55,7 @@ def evaluate_run(path: Path, episodes: int, envs: int, seed: int | None, device:
         env = open_envs(cfg, env_seed, eval_env_count(episodes, envs), evaluation=True)
     except ConfigError as exc:
         raise ToolError(f"cannot make the run's env {cfg.task!r}: {exc}") from None
+    torch.manual_seed(env_seed)  # the posterior's latent samples: the same seed, the same numbers
     try:
         with torch.no_grad():
             result = train.evaluate(run.agent, env, episodes, run.device)
