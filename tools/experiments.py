@@ -669,8 +669,8 @@ def uneven_tasks_lines(scores: dict, labels: dict) -> list:
 
 
 def reevaluated_text(results: list) -> str:
-    """"; the final checkpoints of N runs (ARM TASK seed S, ...) evaluated again on E episodes
-    ...", or "" when no run has an evaluation.json in use."""
+    """"; K of the N runs (ARM TASK seed S, ...) scored at their final checkpoint by E fresh greedy
+    episodes ..." for the runs whose evaluation.json is in use, or "" when there are none."""
     runs = [r for r in results if r.reevaluated is not None]
     if not runs:
         return ""
