@@ -153,6 +153,7 @@ class VectorEnv:
         from gymnasium.vector import AutoresetMode
 
         self.num_envs = int(num_envs)
+        self._pending = None  # the actions of a step under way (step_async without its step_wait)
         env_fns = [functools.partial(_make_gym_env, task, seed + index, dict(make_env_kwargs))
                    for index in range(self.num_envs)]
         if self.num_envs == 1:
@@ -182,11 +183,29 @@ class VectorEnv:
     def step(self, actions) -> dict:
         """Step all envs with ``actions`` (N, A) (in [−1, 1], or one-hot where ``discrete``);
         returns stacked observations."""
+        self.step_async(actions)
+        return self.step_wait()
+
+    def step_async(self, actions) -> None:
+        """Send ``actions`` (as for ``step``) and return at once: the workers step while the caller
+        computes (training runs its updates meanwhile); ``step_wait`` returns the observations.
+        With one env (in-process) the step happens in ``step_wait``."""
         actions = np.asarray(actions, dtype=np.float32)
         if actions.shape != (self.num_envs, self.action_dim):
             raise ValueError(f"actions must have shape ({self.num_envs}, {self.action_dim}), "
                              f"got {actions.shape}")
-        obs, *_ = self._vec.step(actions)
+        if self._pending is not None:
+            raise RuntimeError("a step is already under way: call step_wait() before the next step_async()")
+        self._pending = actions
+        if self.num_envs > 1:
+            self._vec.step_async(actions)
+
+    def step_wait(self) -> dict:
+        """The observations of the step ``step_async`` started (stacked, as ``step`` returns them)."""
+        if self._pending is None:
+            raise RuntimeError("no step is under way: call step_async(actions) first")
+        actions, self._pending = self._pending, None
+        obs, *_ = self._vec.step(actions) if self.num_envs == 1 else self._vec.step_wait()
         return self._stack(obs)
 
     def render(self, size: int = 256) -> np.ndarray:
@@ -194,5 +213,12 @@ class VectorEnv:
         return np.stack(self._vec.call("view", size))
 
     def close(self) -> None:
-        """Close all envs and their worker processes."""
+        """Close all envs and their worker processes (a step under way is finished first)."""
+        if self._pending is not None:
+            self._pending = None
+            if self.num_envs > 1:
+                try:
+                    self._vec.step_wait()
+                except Exception:  # noqa: BLE001 - closing after an error: the step's result is not needed
+                    pass
         self._vec.close()

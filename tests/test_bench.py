@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import fast
+from infra.vector_env import VectorEnv
 from tools import bench
 
 
@@ -111,6 +112,25 @@ def test_bench_run_splits_a_whole_run(tmp_path, capsys):
     assert run["eval_act"]["s"] + run["eval_env_step"]["s"] <= run["evaluate"]["s"]
     assert "s per 1,000 frames" in capsys.readouterr().out
     assert bench.Agent.update.__name__ == "update"  # the timers are gone after the run
+
+
+def test_bench_overlap_times_the_envs_stepping_beside_the_updates_against_after_them(tmp_path, monkeypatch):
+    events = []
+    for name in ("step", "step_async", "step_wait"):
+        method = getattr(VectorEnv, name)
+        monkeypatch.setattr(VectorEnv, name,
+                            lambda self, *a, _m=method, _n=name: events.append(_n) or _m(self, *a))
+    update = bench.timed_update
+    monkeypatch.setattr(bench, "timed_update", lambda *a: events.append("update") or update(*a))
+    result = bench.main(["--size", "debug", "--batch-size", "4", "--batch-length", "8", "--env-tasks", "synthetic_dot",
+                         "--env-counts", "2", "--overlap", "2", "--env-block", "2", "--json", str(tmp_path / "b.json")])
+    row = result["overlap"]
+    assert row["steps_per_update"] == 4  # the cpu recipe's 16 frames an update over 2 envs × 2 frames a step
+    assert row["after_s_per_update"] > 0 and row["beside_s_per_update"] > 0
+    assert events.count("update") == 1 + 2 * 2 * 2  # warm-up, then 2 rounds × 2 forms × 2 updates
+    beside = [e for e in events if e != "step"]  # step_async ... update ... step_wait; step() itself waits
+    assert "step_async,update,step_wait" in ",".join(beside)
+    assert events.count("step_async") - events.count("step") == 2 * 8  # 8 steps a round beside the updates
 
 
 @pytest.mark.parametrize("pad", [0, 3])

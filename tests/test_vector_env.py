@@ -10,7 +10,8 @@ import envs
 @pytest.mark.parametrize("num_envs", [1, 2])
 def test_vector_env_autoreset_matches_single_env_reference(num_envs):
     """After is_last, the next step returns the reset observation (is_first, reward 0) and
-    ignores the action; env i behaves exactly like make_env(task, seed + i)."""
+    ignores the action; env i behaves exactly like make_env(task, seed + i), stepped by ``step``
+    or by ``step_async`` and ``step_wait``."""
     vec = envs.VectorEnv("synthetic_dot", 10, num_envs)
     singles = [envs.make_env("synthetic_dot", 10 + i) for i in range(num_envs)]
     try:
@@ -21,7 +22,11 @@ def test_vector_env_autoreset_matches_single_env_reference(num_envs):
         rng = np.random.default_rng(0)
         for step in range(1, 104):  # two episodes of 50 steps, each followed by a reset step
             actions = rng.uniform(-1, 1, (num_envs, 2)).astype(np.float32)
-            obs = vec.step(actions)
+            if step % 2:
+                obs = vec.step(actions)
+            else:  # as training steps: sent before its updates, collected after them
+                vec.step_async(actions)
+                obs = vec.step_wait()
             for index, env in enumerate(singles):
                 if expected[index]["is_last"]:
                     expected[index] = env.reset()  # the action of this step is ignored
@@ -40,6 +45,25 @@ def test_vector_env_autoreset_matches_single_env_reference(num_envs):
         vec.close()
     with pytest.raises(ValueError, match="actions must have shape"):
         envs.VectorEnv("synthetic_dot", 0, 1).step(np.zeros((2, 2)))
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_vector_env_step_async_and_step_wait_pair_up_and_close_finishes_a_pending_step(num_envs, recwarn):
+    vec = envs.VectorEnv("synthetic_dot", 0, num_envs)
+    try:
+        vec.reset()
+        with pytest.raises(RuntimeError, match="no step is under way"):
+            vec.step_wait()
+        vec.step_async(np.zeros((num_envs, 2)))
+        with pytest.raises(RuntimeError, match="already under way"):
+            vec.step_async(np.zeros((num_envs, 2)))
+        with pytest.raises(ValueError, match="actions must have shape"):
+            vec.step_async(np.zeros((num_envs + 1, 2)))
+        assert vec.step_wait()["image"].shape == (num_envs, 64, 64, 3)
+        vec.step_async(np.zeros((num_envs, 2)))  # left pending, as an error during the updates leaves it
+    finally:
+        vec.close()
+    assert not [w for w in recwarn if "pending" in str(w.message)]  # closed quietly
 
 
 @pytest.mark.slow

@@ -18,6 +18,8 @@ processes) against the bare renderer. Results are printed and written as JSON.
     python tools/bench.py --size small --batch-length 32 --precisions fp32 --rep-losses r2 \
         --forms fast --no-env --thread-counts 1,2  # 1 and 2 threads, alternating
     python tools/bench.py --run "--recipe cpu --task walker_stand --steps 3000"   # a whole run's time split
+    python tools/bench.py --size small --batch-length 32 --threads 1 --env-tasks walker_stand \
+        --env-counts 4 --overlap 6 --env-block 4   # envs stepping after the updates or beside them
 
 Collection also times ``Agent.act`` of the ``--size`` agent for each env count.
 """
@@ -319,14 +321,64 @@ def bench_collection(args, cfg=None) -> dict:
     return out
 
 
+def bench_overlap(args, cfg, device) -> dict:
+    r"""Seconds of one training iteration of the ``cpu`` recipe (an N-env step of
+    ``--env-tasks[0]``, N = the last of ``--env-counts``, and an update every
+    frames-per-update frames, 16 frames there: every second step of 4 envs × 2 frames) with the
+    envs stepping after the updates ("after", ``VectorEnv.step``) and beside them ("beside",
+    ``step_async`` before the updates and ``step_wait`` after them, as ``train.py`` does). The two
+    alternate in each of ``--overlap`` rounds of ``--env-block`` updates; medians over rounds.
+    The updates are the ``--size`` R2-Dreamer agent's on fake data (``--batch-size``,
+    ``--batch-length``)."""
+    import envs
+    recipe = train.Config(**train.RECIPES["cpu"])
+    num, task = args.env_counts[-1], args.env_tasks[0]
+    steps_per_update = train.frames_per_update_of(recipe) / (num * recipe.action_repeat)
+    agent = make_agent(cfg, "r2", False, device)
+    replay = fake_replay(agent, cfg, args.batch_length, device)
+    vec = envs.VectorEnv(task, 0, num, obs="pixels", action_repeat=recipe.action_repeat,
+                         fast_render=args.fast_render)
+    rng = np.random.default_rng(0)
+    times = {"after": [], "beside": []}
+    try:
+        vec.reset()
+        with fast.enabled("fast" in args.forms):
+            timed_update(agent, replay, args.batch_size, args.batch_length)  # warm-up
+            for round_ in range(args.overlap):
+                for form in ("after", "beside") if round_ % 2 == 0 else ("beside", "after"):
+                    start, owed = time.perf_counter(), 0.0
+                    for _ in range(max(1, round(args.env_block * steps_per_update))):
+                        actions = random_actions(rng, num, vec.action_dim, vec.discrete)
+                        if form == "beside":
+                            vec.step_async(actions)
+                        owed += 1 / steps_per_update
+                        while owed >= 1:
+                            timed_update(agent, replay, args.batch_size, args.batch_length)
+                            owed -= 1
+                        if form == "beside":
+                            vec.step_wait()
+                        else:
+                            vec.step(actions)
+                    times[form].append(time.perf_counter() - start)
+    finally:
+        vec.close()
+    out = {"task": task, "envs": num, "steps_per_update": steps_per_update}
+    for form, seconds in times.items():
+        out[f"{form}_s_per_update"] = statistics.median(seconds) / args.env_block
+    out["speedup_beside_over_after"] = out["after_s_per_update"] / out["beside_s_per_update"]
+    return out
+
+
 def bench_run(flags: str) -> dict:
     r"""A whole ``train.py`` run with ``flags``, its wall-clock and CPU seconds split into the
     updates, acting and env steps of collection, and evaluation (its acting and env steps apart).
 
-    The pieces are timed by wrapping ``Agent.update``, ``Agent.act``, ``VectorEnv.step`` and
+    The pieces are timed by wrapping ``Agent.update``, ``Agent.act``, ``VectorEnv.step_wait`` and
     ``train.evaluate`` for the run; "other" is the rest of the loop (replay, logging,
-    checkpoints, env start-up). CPU seconds are the main process's: the env workers render in
-    their own processes, so an env step's CPU column is only its waiting main process's share.
+    checkpoints, env start-up). Training's env steps run beside its updates (``step_async``
+    before them), so their row is the wait that is left after the updates. CPU seconds are the
+    main process's: the env workers render in their own processes, so an env step's CPU column
+    is only its waiting main process's share.
     Without ``--logdir`` in ``flags`` the run goes to a temporary folder.
     """
     import dataclasses
@@ -356,7 +408,7 @@ def bench_run(flags: str) -> dict:
         return wrapper
 
     patches = [(Agent, "update", "update", None), (Agent, "act", "act", "eval_act"),
-               (VectorEnv, "step", "env_step", "eval_env_step"), (train, "evaluate", "evaluate", None)]
+               (VectorEnv, "step_wait", "env_step", "eval_env_step"), (train, "evaluate", "evaluate", None)]
     saved = [(owner, name, getattr(owner, name)) for owner, name, _, _ in patches]
     for owner, name, label, eval_label in patches:
         setattr(owner, name, timed(getattr(owner, name), label, eval_label))
@@ -436,6 +488,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--run", default=None, metavar="FLAGS",
                         help="instead: a whole train.py run with these flags (one string), its time split into "
                              "updates, collection and evaluation")
+    parser.add_argument("--overlap", type=int, default=0, metavar="ROUNDS",
+                        help="instead: the cpu recipe's training iteration with the envs stepping after the updates "
+                             "against beside them (train.py's), alternating for ROUNDS rounds of --env-block updates")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
     args = parser.parse_args(argv)
     if args.thread_counts is not None and min(args.thread_counts) < 1:
@@ -490,6 +545,19 @@ def main(argv=None) -> dict:
             "batch": [args.batch_size, args.batch_length], "allocator": "glibc, freed memory kept" if kept else "default"}
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
+    if args.overlap:
+        if args.no_env:
+            parser.error("--overlap steps real envs: leave out --no-env")
+        result = {"info": info, "overlap": bench_overlap(args, cfg, device)}
+        row = result["overlap"]
+        print(f"machine: {info}")
+        print(f"a training iteration per update ({row['envs']} {row['task']} envs, an update every "
+              f"{row['steps_per_update']:g} steps): envs after the updates {row['after_s_per_update']:.3f} s, "
+              f"beside them {row['beside_s_per_update']:.3f} s ({row['speedup_beside_over_after']:.2f}x)")
+        with open(args.json, "w") as handle:
+            json.dump(result, handle, indent=2)
+        print(f"wrote {args.json}")
+        return result
     # The peak is measured before and after the updates and the higher figure kept: on a shared
     # machine one measurement can land in a slow spell and flatter the update's fraction of it.
     dtypes = {name: dtype for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16))
