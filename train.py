@@ -95,7 +95,6 @@ def train(cfg: Config) -> dict:
             action = action * (~obs_t["is_last"]).unsqueeze(-1)  # zeroed on an episode's last step
             replay.add({**obs_t, "action": action, "stoch": state[0], "deter": state[1]})
             run.collected(obs)  # frames (not those of reset observations), episode returns
-            run.train_envs.step_async(action.cpu().numpy())  # the envs step (o_t+1) while the model trains
             # Train once each env holds more than T + 1 steps' frames: the train ratio's updates.
             if p.step // (cfg.envs * cfg.action_repeat) > cfg.batch_length + 1 and replay.can_sample(cfg.batch_length):
                 for _ in range(updates_due(p, frames_per_update, cfg.pretrain)):
@@ -103,7 +102,7 @@ def train(cfg: Config) -> dict:
                     metrics, stoch, deter = agent.update(run.to_device(sample))
                     if run.updated(metrics, sample):  # False: skipped for a NaN/Inf (counted)
                         replay.write_latents(sample, stoch, deter)  # fresh context latents
-            obs = run.train_envs.step_wait()
+            obs = run.train_envs.step(action.cpu().numpy())
         return run.result
 
 

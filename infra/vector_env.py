@@ -188,7 +188,8 @@ class VectorEnv:
 
     def step_async(self, actions) -> None:
         """Send ``actions`` (as for ``step``) and return at once: the workers step while the caller
-        computes (training runs its updates meanwhile); ``step_wait`` returns the observations.
+        computes (``tools/bench.py --overlap`` times updates run meanwhile); ``step_wait`` returns
+        the observations.
         With one env (in-process) the step happens in ``step_wait``."""
         actions = np.asarray(actions, dtype=np.float32)
         if actions.shape != (self.num_envs, self.action_dim):

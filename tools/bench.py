@@ -325,8 +325,8 @@ def bench_overlap(args, cfg, device) -> dict:
     r"""Seconds of one training iteration of the ``cpu`` recipe (an N-env step of
     ``--env-tasks[0]``, N = the last of ``--env-counts``, and an update every
     frames-per-update frames, 16 frames there: every second step of 4 envs × 2 frames) with the
-    envs stepping after the updates ("after", ``VectorEnv.step``) and beside them ("beside",
-    ``step_async`` before the updates and ``step_wait`` after them, as ``train.py`` does). The two
+    envs stepping after the updates ("after", ``VectorEnv.step``, as ``train.py`` does) and beside
+    them ("beside", ``step_async`` before the updates and ``step_wait`` after them). The two
     alternate in each of ``--overlap`` rounds of ``--env-block`` updates; medians over rounds.
     The updates are the ``--size`` R2-Dreamer agent's on fake data (``--batch-size``,
     ``--batch-length``)."""
@@ -375,8 +375,7 @@ def bench_run(flags: str) -> dict:
 
     The pieces are timed by wrapping ``Agent.update``, ``Agent.act``, ``VectorEnv.step_wait`` and
     ``train.evaluate`` for the run; "other" is the rest of the loop (replay, logging,
-    checkpoints, env start-up). Training's env steps run beside its updates (``step_async``
-    before them), so their row is the wait that is left after the updates. CPU seconds are the
+    checkpoints, env start-up). CPU seconds are the
     main process's: the env workers render in their own processes, so an env step's CPU column
     is only its waiting main process's share.
     Without ``--logdir`` in ``flags`` the run goes to a temporary folder.
@@ -490,7 +489,7 @@ def main(argv=None) -> dict:
                              "updates, collection and evaluation")
     parser.add_argument("--overlap", type=int, default=0, metavar="ROUNDS",
                         help="instead: the cpu recipe's training iteration with the envs stepping after the updates "
-                             "against beside them (train.py's), alternating for ROUNDS rounds of --env-block updates")
+                             "(train.py's) against beside them, alternating for ROUNDS rounds of --env-block updates")
     parser.add_argument("--json", default="bench.json", help="where to write the results")
     args = parser.parse_args(argv)
     if args.thread_counts is not None and min(args.thread_counts) < 1:
