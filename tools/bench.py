@@ -375,9 +375,8 @@ def bench_run(flags: str) -> dict:
 
     The pieces are timed by wrapping ``Agent.update``, ``Agent.act``, ``VectorEnv.step_wait`` and
     ``train.evaluate`` for the run; "other" is the rest of the loop (replay, logging,
-    checkpoints, env start-up). CPU seconds are the
-    main process's: the env workers render in their own processes, so an env step's CPU column
-    is only its waiting main process's share.
+    checkpoints, env start-up). CPU seconds are the main process's: the env workers render in
+    their own processes, so an env step's CPU column is only its waiting main process's share.
     Without ``--logdir`` in ``flags`` the run goes to a temporary folder.
     """
     import dataclasses
