@@ -56,6 +56,8 @@ def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.dev
     agent = Agent(obs_space, action_dim, discrete, model=model, behavior=behavior, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2),
                   eps=cfg.eps, agc=cfg.agc, agc_pmin=cfg.agc_pmin, warmup=cfg.warmup, amp=amp,
                   loss_scales=scales, augment=cfg.augment, shift_pad=cfg.shift_pad).to(device)
+    if cfg.fast:  # the exact speed rewrites, on this agent's modules and optimiser only (fast/)
+        fast.apply(agent)  # before compile_agent: dynamo traces the forms in place
     if cfg.compile if cfg.compile is not None else device.type == "cuda":
         from infra.compile import compile_agent
         compile_agent(agent)
@@ -187,10 +189,9 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
 
 # ------------------------------------------------------------------------------- entry points
 def main(cfg: Config) -> dict:
-    """Check ``cfg``, set up the process (fast forms, allocator, seeds), then train or dry-run."""
+    """Check ``cfg``, set up the process (threads, allocator, seeds), then train or dry-run."""
     check_config(cfg, MODEL_FIELDS)
     device = resolve_device(cfg.device)
-    fast.enable(cfg.fast)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if device.type == "cpu" and cfg.fast and cfg.keep_freed_memory:

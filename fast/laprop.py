@@ -56,8 +56,8 @@ def with_optimizer_hooks(step):
     r"""``step`` inside torch.optim.Optimizer's hook and profiler wrapper, marked ``hooked``.
 
     Optimizer wraps a class's ``step`` so when the class's first instance is made, unless it is
-    marked already; a step swapped in later must come wrapped, or the optimizer step hooks of
-    existing instances would stop running.
+    marked already. An optimiser that ``fast.apply`` moves to its fast class was made as a
+    LaProp, so the fast class's ``step`` must come wrapped, or its step hooks would stop running.
     """
     if getattr(step, "hooked", False):
         return step

@@ -14,9 +14,15 @@ The pairs still cancel first (each difference is formed before any sum across pa
 wide products and the 127 wide row sums of the plain form, which run slowly on a CPU (the rows
 are not a multiple of the vector width), become one matrix-vector product. Bins that are not
 exactly symmetric take the plain form.
+
+A TwoHot is made afresh at every call of the modules' methods that return one
+(``WorldModel.reward_dist``, ``ActorCritic.value``): ``made_fast`` is such a method with the
+distribution it returns in the fast form (``fast.FORMS``' ``made_by``).
 """
 
 from __future__ import annotations
+
+import functools
 
 import torch
 
@@ -49,3 +55,15 @@ def mean(self: TwoHot) -> torch.Tensor:
     mid = (bins.shape[0] - 1) // 2
     pairs = probs[..., mid + 1:] - probs[..., :mid].flip(-1)  # p_{m+j} − p_{m−j}, j = 1 … m
     return pairs @ bins[mid + 1:] + probs[..., mid] * bins[mid]
+
+
+def made_fast(method, plain: type, fast: type):
+    """``method`` (a module's, returning a ``plain`` distribution) returning it as ``fast``, its
+    subclass with the fast ``mean`` (the same object otherwise: logits, bins, cached log-probs)."""
+    @functools.wraps(method)
+    def fast_method(self, *args, **kwargs):
+        dist = method(self, *args, **kwargs)
+        if type(dist) is plain and not torch.compiler.is_compiling():
+            dist.__class__ = fast
+        return dist
+    return fast_method
