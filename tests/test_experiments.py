@@ -172,7 +172,7 @@ def test_a_run_that_an_earlier_experiment_trains_is_shared_not_trained_twice(cap
     code, lines, err = run(capsys, "report", "augmentation", "--scale", "cpu", "--root", root, "--reps", "50")
     assert code == 0, err
     text = "\n".join(lines)
-    assert "| walker_stand | 600 [600, 600] (1/3) | — (0/3) | — (0/3) |" in text
+    assert "| walker_stand | 600 [600, 600] (1/3; logged evaluation) | — (0/3) | — (0/3) |" in text
     assert f"r2's runs in {Path(dmc[0]).parent.parent}/TASK/seedS (the same runs as there)" in text
 
 
@@ -388,8 +388,8 @@ def test_report_of_fake_runs_writes_the_table_and_the_figures(capsys, tmp_path):
     # the decoder: 0.1 0.2 0.3 | 0.4 0.5 (the short run is unfinished and left out)
     assert rows["DreamerV3 (decoder)"].split(" | ")[1] == f"5/{3 * len(tasks)}"
     assert f"| R2-Dreamer | DreamerV3 (decoder) | 2/{len(tasks)} | 1.000 [1.000, 1.000] |" in text
-    assert f"| {tasks[0]} | 600 [500, 700] (3/3) | 200 [100, 300] (3/3) |" in text
-    assert f"| {tasks[1]} | 850 [800, 900] (2/3) | 450 [400, 500] (2/3) |" in text
+    assert f"| {tasks[0]} | 600 [500, 700] (3/3; logged evaluation) | 200 [100, 300] (3/3; logged evaluation) |" in text
+    assert f"| {tasks[1]} | 850 [800, 900] (2/3; logged evaluation) | 450 [400, 500] (2/3; logged evaluation) |" in text
     assert "11 started, 10 finished" in text  # started: 3 + 2 + 3 + 3
     assert "on different tasks" not in text  # both arms have finished runs on both tasks
 
@@ -450,12 +450,40 @@ def test_a_re_evaluation_of_the_final_checkpoint_replaces_the_logged_final_score
     code, lines, err = run(capsys, "report", "dmc", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
     assert code == 0, err
     text = "\n".join(lines)
-    assert f"| {task} | 300 [100, 500] (3/3) |" in text  # 500 (re-evaluated), 100, 300
+    assert f"| {task} | 300 [100, 500] (3/3; 1 on 20 fresh episodes, 2 on logged evaluation) |" in text  # 500, 100, 300
     assert f"1 of the 3 runs (r2 {task} seed {experiments.CPU_SEEDS[0]}) scored at their final checkpoint by 20 " \
            "fresh greedy episodes" in text
     (folder / "evaluation.json").write_text("{\"frames\": 1}")
     code, _, err = run(capsys, "report", "dmc", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
     assert code == 2 and "not a tools/evaluate.py evaluation" in err and len(err.splitlines()) == 1
+
+
+def test_each_final_score_is_marked_with_its_scoring_protocol(capsys, tmp_path):
+    """The per-task table says what each arm's scores are the mean of: its runs' logged evaluation
+    (config.json's eval_episodes) or their final checkpoint's evaluation.json, and how many runs of
+    each where an arm mixes the two."""
+    tasks, frames, arms = experiments.CPU["dmc"]
+    task = tasks[0]
+    for arm in ("r2", "dreamer"):
+        for seed in experiments.CPU_SEEDS:
+            folder = Path(experiments.run_folder(str(tmp_path), "cpu", "dmc", arm, task, seed))
+            make_run(folder, task, arm, {0: 0.0, frames: 200.0}, eval_episodes=5)
+            if arm == "dreamer" or seed == experiments.CPU_SEEDS[0]:
+                (folder / "evaluation.json").write_text(json.dumps(
+                    {"frames": frames, "episodes": 20, "return": 400.0, "success": None}))
+    folder = Path(experiments.run_folder(str(tmp_path), "cpu", "dmc", "r2", tasks[1], 0))
+    make_run(folder, tasks[1], "r2", {0: 0.0})  # started, unfinished: no mark
+    code, lines, err = run(capsys, "report", "dmc", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
+    assert code == 0, err
+    text = "\n".join(lines)
+    assert ("| " + task + " | 267 [200, 400] (3/3; 1 on 20 fresh episodes, 2 on 5 logged episodes) | "
+            "400 [400, 400] (3/3; 20 fresh episodes) |") in text
+    assert f"| {tasks[1]} | — (0/3) | — (0/3) |" in text
+    assert '"N logged episodes", the run\'s own evaluation at the budget' in text
+    result = experiments.RunResult("r2", task, 0, folder, {}, 0.1, logged_episodes=10)
+    assert result.protocol() == "10 logged episodes"
+    assert dataclasses.replace(result, reevaluated=20).protocol() == "20 fresh episodes"
+    assert experiments.protocol_text([result, result]) == "10 logged episodes"
 
 
 def test_report_counts_runs_and_leaves_out_runs_of_another_agent(capsys, tmp_path):
@@ -469,7 +497,7 @@ def test_report_counts_runs_and_leaves_out_runs_of_another_agent(capsys, tmp_pat
     assert f"{other}: trained with rep_loss=infonce, not the arm {arms[0]}'s rep_loss={arms[0]}: left out" in err
     text = "\n".join(lines)
     assert "1 started, 1 finished" in text and "## Meta-World MT1" in text
-    assert f"| {tasks[0]} | 0.80 [0.80, 0.80] (1/3) |" in text
+    assert f"| {tasks[0]} | 0.80 [0.80, 0.80] (1/3; logged evaluation) |" in text
     assert "Final success rate per task" in text
 
 

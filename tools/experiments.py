@@ -54,7 +54,9 @@ and min–max band) and ``EXPERIMENT_intervals.png`` (aggregates with 95 % CIs) 
 ``tools/aggregate.py``'s (Agarwal et al. 2021: final normalised score per run, IQM, mean,
 median, optimality gap with stratified-bootstrap intervals, probability of improvement), per
 suite. A run whose folder holds ``evaluation.json`` (``tools/evaluate.py RUN --save``: its final
-checkpoint on more greedy episodes) is scored by it at that frame; the report names those runs.
+checkpoint on more greedy episodes) is scored by it at that frame; the report names those runs,
+and the per-task table marks each score with its protocol ("20 fresh episodes" or "5 logged
+episodes").
 """
 
 from __future__ import annotations
@@ -510,6 +512,14 @@ class RunResult:
     final: float | None  # raw final score (None: unfinished)
     monitors: dict = dataclasses.field(default_factory=dict)  # {MONITORS key: {frame: value}}
     reevaluated: int | None = None  # episodes of its evaluation.json, when that replaced a logged evaluation
+    logged_episodes: int | None = None  # episodes of each logged evaluation (its config's eval_episodes)
+
+    def protocol(self) -> str:
+        """What its final score is the mean of: "20 fresh episodes" (its final checkpoint evaluated
+        again, evaluation.json) or "5 logged episodes" (the run's own evaluation at the budget)."""
+        if self.reevaluated is not None:
+            return f"{self.reevaluated} fresh episodes"
+        return f"{self.logged_episodes} logged episodes" if self.logged_episodes else "logged evaluation"
 
 
 def arm_settings(arm: str) -> dict:
@@ -538,8 +548,10 @@ def read_results(grid: Grid, root: str, last: int) -> tuple:
         points = plot.seed_points(records, aggregate.score_key(task))
         episodes = reevaluate(points, _common.read_evaluation(path), task)
         monitors = {key: plot.seed_points(records, key) for key in MONITORS}
+        logged = config.get("eval_episodes")
         results.append(RunResult(arm, task, seed, path, points, aggregate.final_score(points, grid.frames, last),
-                                 {key: values for key, values in monitors.items() if values}, episodes))
+                                 {key: values for key, values in monitors.items() if values}, episodes,
+                                 int(logged) if isinstance(logged, (int, float)) and logged > 0 else None))
     return results, len(jobs)
 
 
@@ -622,13 +634,17 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
                     if (x, y) in better else [labels[x], labels[y], f"0/{len(tasks)}", "—"] for x, y in pairs]
             lines += [aggregate.markdown_table(["X", "Y", "tasks", "P(X > Y)"], rows), ""]
         metric = "success rate" if suite == "metaworld" else "return"
-        lines += [f"Final {metric} per task: mean [min, max] over the finished seeds (finished/seeds):", ""]
+        lines += [f"Final {metric} per task: mean [min, max] over the finished seeds (finished/seeds; what each "
+                  "final score is the mean of: \"N logged episodes\", the run's own evaluation at the budget, or "
+                  "\"N fresh episodes\", its final checkpoint evaluated again by tools/evaluate.py --save):", ""]
         rows = []
         for task in tasks:
             cells = []
             for arm in grid.arms:
-                values = [r.final for r in results if r.arm == arm and r.task == task and r.final is not None]
-                cells.append(f"{score_text(values, task)} ({len(values)}/{len(grid.seeds)})")
+                finished = [r for r in results if r.arm == arm and r.task == task and r.final is not None]
+                values = [r.final for r in finished]
+                marks = f"; {protocol_text(finished)}" if finished else ""
+                cells.append(f"{score_text(values, task)} ({len(values)}/{len(grid.seeds)}{marks})")
             rows.append([task, *cells])
         lines += [aggregate.markdown_table(["task", *(labels[arm] for arm in grid.arms)], rows), ""]
     lines += monitor_lines(grid, results, labels)
@@ -679,6 +695,17 @@ def reevaluated_text(results: list) -> str:
     return (f"; {len(runs)} of the {len(results)} runs ({names}) scored at their final checkpoint by "
             f"{'/'.join(map(str, counts))} fresh greedy episodes instead of the logged evaluation "
             f"(tools/evaluate.py --save, the runs' evaluation.json)")
+
+
+def protocol_text(results: list) -> str:
+    """The scoring protocol of these runs: "5 logged episodes" when they share one, else each with
+    its count in first-seen order ("2 on 5 logged episodes, 1 on 20 fresh episodes")."""
+    counts = {}
+    for result in results:
+        counts[result.protocol()] = counts.get(result.protocol(), 0) + 1
+    if len(counts) == 1:
+        return next(iter(counts))
+    return ", ".join(f"{count} on {protocol}" for protocol, count in counts.items())
 
 
 def shared_text(results: list, folder: str) -> str:
