@@ -5,14 +5,15 @@ source in a comment; each field is a ``--flag`` of ``python train.py`` (``--help
 their defaults, the paper's DMC runs). Named settings are plain dicts applied in this order, the
 explicit flags last (they win): the task suite's protocol (``SUITE_SETTINGS``), the ``--recipe``
 (``RECIPES``), the ``--size`` preset (``SIZES``). ``parse_args`` builds a ``Config`` from a
-command line. Importing this file has no side effects.
+command line (``train.parse_args`` gives it the task names of ``envs``). Each ``--help`` group is
+the ``section`` its first field names. Importing this file has no side effects.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from infra.cli import field, parse_args as _parse_args
+from infra.cli import ConfigError, field, parse_args as _parse_args
 
 # Model sizes (paper §4, as DreamerV3's; the official size presets). `debug` is a tiny model for
 # tests and smoke runs; neither it nor `small` is a size of the paper.
@@ -52,11 +53,11 @@ SUITE_SETTINGS = {
 }
 
 
-def suite_settings(task: str) -> dict:
-    """The benchmark protocol of ``task``'s suite ({} for DMC, Meta-World and unknown names)."""
-    import envs
+def suite_settings(task: str, suite_of) -> dict:
+    """The benchmark protocol of ``task``'s suite ({} for DMC, Meta-World and unknown names);
+    ``suite_of``: task name → suite name, a ValueError for an unknown name (``envs.check_task``)."""
     try:
-        return SUITE_SETTINGS.get(envs.check_task(task), {})
+        return SUITE_SETTINGS.get(suite_of(task), {})
     except ValueError:
         return {}
 
@@ -69,10 +70,10 @@ RESUME_MUST_MATCH = ("task", "obs", "size", "rep_loss", "image_size", "envs", "a
 class Config:
     """Every setting of a run. Defaults: the paper's DMC runs (the official dmc_vision, size12M)."""
 
-    # --- the run --------------------------------------------------------------------------------
     recipe: str = field("paper", "named settings: paper (the paper's runs), cpu (learns in 1–2 hours on "
                         "2 CPU cores) or smoke (the whole loop in about two minutes); explicit flags win",
-                        choices=tuple(RECIPES))
+                        choices=tuple(RECIPES),
+                        section="the run")
     task: str = field("walker_walk", "task name; --list-tasks prints them all")
     obs: str = field("pixels", "observation type", choices=("pixels", "state"))
     steps: int = field(1_010_000, "environment frames to train for (action repeat included)")
@@ -84,18 +85,20 @@ class Config:
     eval_every: int = field(10_000, "frames between evaluations (also at frame 0)")
     eval_episodes: int = field(10, "greedy episodes per evaluation")
     log_every: int = field(5_000, "frames between train metric logs")
-    # --- data and the train ratio (paper §3, Algorithm 1) ---------------------------------------
-    train_ratio: int = field(512, "replayed steps per agent step: one update per B·T·repeat/ratio frames")
+
+    train_ratio: int = field(512, "replayed steps per agent step: one update per B·T·repeat/ratio frames",
+                             section="data and the train ratio (paper §3, Algorithm 1)")
     batch_size: int = field(16, "B, replay sequences per update")
     batch_length: int = field(64, "T, steps per replay sequence")
     action_repeat: int = field(2, "frames per agent step")
     image_size: int = field(64, "rendered image side (a multiple of 16; the paper uses 64)")
     replay_capacity: int = field(500_000, "replay transitions kept (about 22 KB each at 12M)")
     pretrain: int = field(0, "updates at the first training iteration (the official pretrain)")
-    # --- world model and representation (paper §2–3) --------------------------------------------
+
     rep_loss: str = field("r2", "representation loss: r2 (R2-Dreamer), dreamer (DreamerV3's decoder), "
                           "infonce (Dreamer-InfoNCE) or dreamerpro (DreamerPro); paper §4",
-                          choices=("r2", "dreamer", "infonce", "dreamerpro"))
+                          choices=("r2", "dreamer", "infonce", "dreamerpro"),
+                          section="world model and representation (paper §2–3)")
     augment: str = field("none", "shift: train on images shifted by up to --shift-pad px (the augmentation "
                          "ablation, paper §5)", choices=("none", "shift"))
     shift_pad: int = field(3, "largest shift in pixels, of --augment shift and of DreamerPro's two views")
@@ -103,8 +106,9 @@ class Config:
     free_nats: float = field(1.0, "KL free bits, in nats (DreamerV3)")
     unimix: float = field(0.01, "uniform mixture of the latent and discrete-action categoricals (DreamerV3)")
     bins: int = field(255, "two-hot bins of the reward and critic heads (DreamerV3)")
-    # --- loss scales (paper §3: L = Σ scale · term) ---------------------------------------------
-    scale_dyn: float = field(1.0, "scale of L_dyn, KL(sg(q) ‖ p)")
+
+    scale_dyn: float = field(1.0, "scale of L_dyn, KL(sg(q) ‖ p)",
+                             section="loss scales (paper §3: L = Σ scale · term)")
     scale_rep: float = field(0.1, "scale of L_rep, KL(q ‖ sg(p))")
     scale_r2: float = field(0.05, "scale of L_R2 (paper §2)")
     scale_reward: float = field(1.0, "scale of the reward NLL")
@@ -112,8 +116,9 @@ class Config:
     scale_policy: float = field(1.0, "scale of the actor loss")
     scale_value: float = field(1.0, "scale of the critic loss on imagination")
     scale_repval: float = field(0.3, "scale of the critic loss on replay (official repval)")
-    # --- behaviour learning in imagination (paper §3; DreamerV3) --------------------------------
-    horizon: int = field(15, "imagination horizon H")
+
+    horizon: int = field(15, "imagination horizon H",
+                         section="behaviour learning in imagination (paper §3; DreamerV3)")
     discount_horizon: float = field(333.0, "γ = 1 − 1/discount_horizon")
     return_lambda: float = field(0.95, "λ of the λ-returns")
     entropy: float = field(3e-4, "η, actor entropy bonus")
@@ -126,24 +131,27 @@ class Config:
     return_low: float = field(0.05, "lower percentile of the return scale S")
     return_high: float = field(0.95, "upper percentile of the return scale S")
     return_decay: float = field(0.99, "EMA decay of the return percentiles")
-    # --- DreamerPro, the prototype baseline (paper §4; its official settings) ------------------
-    pro_prototypes: int = field(2500, "DreamerPro: number of prototypes")
+
+    pro_prototypes: int = field(2500, "DreamerPro: number of prototypes",
+                                section="DreamerPro, the prototype baseline (paper §4; its official settings)")
     pro_dim: int = field(32, "DreamerPro: prototype dimension")
     pro_temperature: float = field(0.1, "DreamerPro: softmax temperature of the prototype scores")
     pro_sinkhorn_eps: float = field(0.05, "DreamerPro: Sinkhorn-Knopp ε")
     pro_sinkhorn_iters: int = field(3, "DreamerPro: Sinkhorn-Knopp iterations")
     pro_ema: float = field(0.05, "DreamerPro: EMA fraction of the target encoder and projection")
     pro_freeze: int = field(10_000, "DreamerPro: updates during which the prototypes are frozen")
-    # --- optimisation (paper §3) ----------------------------------------------------------------
-    lr: float = field(4e-5, "LaProp learning rate (one for all modules)")
+
+    lr: float = field(4e-5, "LaProp learning rate (one for all modules)",
+                      section="optimisation (paper §3)")
     beta1: float = field(0.9, "LaProp β₁")
     beta2: float = field(0.999, "LaProp β₂")
     eps: float = field(1e-20, "LaProp ε")
     agc: float = field(0.3, "adaptive gradient clipping: ‖g‖ ≤ agc · max(‖θ‖, agc_pmin) per tensor")
     agc_pmin: float = field(1e-3, "the smallest ‖θ‖ AGC uses")
     warmup: int = field(1000, "updates of linear learning-rate warm-up")
-    # --- model sizes: filled from the --size preset unless given (paper §4) ----------------------
-    size: str = field("12M", "model size preset", choices=tuple(SIZES))
+
+    size: str = field("12M", "model size preset", choices=tuple(SIZES),
+                      section="model sizes: filled from the --size preset unless given (paper §4)")
     deter: int = field(2048, "RSSM deterministic size D")
     hidden: int = field(256, "RSSM hidden width")
     stoch: int = field(32, "latent variables S")
@@ -151,9 +159,10 @@ class Config:
     blocks: int = field(8, "block-GRU blocks G")
     depth: int = field(16, "CNN depth (channels of the first stage / 2)")
     units: int = field(256, "MLP width U")
-    # --- engineering: the same method, faster or safer (docs/speed.md, docs/runs.md) -------------
+
     threads: int = field(0, "torch threads of the update (0: torch's default, one per core); with several runs "
-                         "on one machine give each cores / runs (tools/sweep.py --local does)")
+                         "on one machine give each cores / runs (tools/sweep.py --local does)",
+                         section="engineering: the same method, faster or safer (docs/speed.md, docs/runs.md)")
     fast: bool = field(True, "exact speed rewrites (fast/; --no-fast runs the plain forms the code defines)")
     compile: bool | None = field(None, "torch.compile the model (default: on for CUDA)")
     amp: bool | None = field(None, "bf16 autocast for the update (default: on for CUDA and for CPUs with bf16 "
@@ -167,9 +176,10 @@ class Config:
     dry_run: bool = field(False, "build everything, render one observation, time two updates on a batch of it, "
                           "exit (fails if a loss is not finite)")
     max_skips: int = field(10, "stop after this many consecutive updates with a non-finite loss or gradient")
-    # --- Distracting Control Suite (docs/benchmarks.md) ------------------------------------------
-    distraction: str = field("color,camera", "dcs_<task> only: distraction types, comma-separated: color, camera, "
-                             "background (needs --distraction-videos), or none")
+
+    distraction: str = field("camera,color", "dcs_<task> only: distraction types, comma-separated: color, camera, "
+                             "background (needs --distraction-videos), or none",
+                             section="Distracting Control Suite (docs/benchmarks.md)")
     distraction_difficulty: str = field("easy", "dcs_<task> only: the suite's preset: the colour range, camera "
                                         "angles and zoom, background videos grow with it",
                                         choices=("easy", "medium", "hard"))
@@ -179,13 +189,29 @@ class Config:
                                     "2017's JPEGImages/480p (default: none)")
 
 
-def parse_args(argv=None) -> Config:
+    def __post_init__(self):
+        # One spelling per set of distraction types (sorted, each once): the order of
+        # --distraction does not make another run (its folder, default_logdir, hashes the text).
+        if isinstance(self.distraction, str):
+            names = {name.strip() for name in self.distraction.split(",") if name.strip()}
+            object.__setattr__(self, "distraction", ",".join(sorted(names)))
+
+
+def parse_args(argv=None, suite_of=None, list_tasks=None) -> Config:
     """Config from the command line: defaults, the task suite's protocol (``SUITE_SETTINGS``), the
-    --recipe, the --size preset, then the flags."""
-    def list_tasks(args):
+    --recipe, the --size preset, then the flags.
+
+    Args:
+        argv: the flags (default: ``sys.argv[1:]``).
+        suite_of: task name → suite name (``envs.check_task``) for the suite's protocol; None: none.
+        list_tasks: callable() → the printable task listing of ``--list-tasks`` (``envs.list_tasks``).
+    """
+    def list_and_exit(args):
         if args.get("list_tasks"):
-            import envs
-            print(envs.list_tasks())
+            if list_tasks is None:
+                raise ConfigError("--list-tasks: no task listing given here (python train.py --list-tasks)")
+            print(list_tasks())
             raise SystemExit(0)
-    return _parse_args(Config, SIZES, MODEL_FIELDS, argv, "Train R2-Dreamer.", extra=list_tasks, recipes=RECIPES,
-                       protocols=suite_settings)
+    protocols = None if suite_of is None else (lambda task: suite_settings(task, suite_of))
+    return _parse_args(Config, SIZES, MODEL_FIELDS, argv, "Train R2-Dreamer.", extra=list_and_exit, recipes=RECIPES,
+                       protocols=protocols)

@@ -27,9 +27,11 @@ Actions are float arrays of shape (A,): in [-1, 1] for continuous control, one-h
 choices where the env's ``discrete`` is True (Atari, Crafter, Memory Maze, synthetic_dot_discrete).
 Each env exposes ``obs_space`` (key -> (shape, dtype) for the image/state keys), ``action_dim``,
 ``discrete``, ``flags`` (its bool keys), ``log_keys`` and ``close()``.
-``VectorEnv`` (``infra/vector_env.py``) steps several in separate processes.
+``VectorEnv`` (``suites/vector_env.py``) steps several in separate processes. ``env_kwargs`` turns a
+run's ``config.Config`` into ``make_env``'s settings, the one way training, evaluation and the
+tools rebuild a run's env; ``check_config`` says in one line when a Config cannot work for its task.
 
-Rendering: ``make_env`` chooses MuJoCo's OpenGL backend (``infra.rendering.select_backend``)
+Rendering: ``make_env`` chooses MuJoCo's OpenGL backend (``suites.rendering.select_backend``)
 before MuJoCo is imported; dm_control and metaworld are imported only when a task needs them,
 so ``import envs`` is fast, has no side effects, and works without them.
 """
@@ -37,10 +39,9 @@ so ``import envs`` is fast, has no side effects, and works without them.
 from __future__ import annotations
 
 import difflib
+import functools
 
-from infra import rendering
-from infra.vector_env import VectorEnv  # noqa: F401  (part of this interface)
-from suites import check_obs_args
+from suites import check_obs_args, rendering, vector_env
 from suites import atari, crafter, distracting, dmc, memory_maze
 from suites.dmc import DMCEnv  # noqa: F401  (part of this interface)
 from suites.dmc_subtle import SUBTLE_TASKS
@@ -160,3 +161,36 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
     return DMCEnv(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat,
                   fast_render=fast_render, distraction=distraction)
 
+
+
+class VectorEnv(vector_env.VectorEnv):
+    """``num_envs`` envs of ``task`` stepped together, each in its own process: env i is
+    ``make_env(task, seed + i, **make_env_kwargs)`` (``suites/vector_env.py``: the reset
+    semantics, the worker processes)."""
+
+    def __init__(self, task: str, seed: int, num_envs: int = 1, context: str = "spawn", **make_env_kwargs):
+        check_task(task)
+        super().__init__(functools.partial(make_env, task, **make_env_kwargs), seed, num_envs, context)
+
+
+# ------------------------------------------------------------------------------ a run's env
+
+
+def env_kwargs(cfg, evaluation: tuple | None = None) -> dict:
+    """``make_env``'s keyword arguments (all but task and seed) for a run's ``config.Config``: the
+    observation, image size, action repeat, rendering and, on the Distracting Control Suite, the
+    run's distraction (``evaluation``: the (seed of env 0, envs, episodes) of an evaluation's
+    envs, ``suites.distracting.from_config``). Training, evaluation and every tool build a run's
+    env from this, so they all build the same one."""
+    kwargs = dict(obs=cfg.obs, size=(cfg.image_size, cfg.image_size), action_repeat=cfg.action_repeat,
+                  fast_render=cfg.fast_render)
+    if check_task(cfg.task) == "distracting":
+        kwargs["distraction"] = distracting.from_config(cfg, evaluation)
+    return kwargs
+
+
+def check_config(cfg) -> None:
+    """ValueError (one line) when a run's ``config.Config`` cannot work for its task: an unknown
+    task name, or Distracting Control Suite settings that cannot work (its extra missing, a
+    background without videos; ``suites.distracting.check_config``)."""
+    distracting.check_config(cfg, check_task(cfg.task))

@@ -10,7 +10,9 @@ r"""Train R2-Dreamer: ``python train.py --task walker_walk`` (paper §3, Algorit
 
 The settings are ``config.Config``, the hyperparameter sheet (every number of the method, with
 its source, and its ``--flag``: ``python train.py --help``). ``train`` is the loop; the
-bookkeeping (run folder, resume, checkpoints, signals, logging) is behind ``infra.run.Run``.
+bookkeeping (run folder, resume, checkpoints, signals, logging) is behind ``infra.run.Run``, which
+gets the agent and the envs from the factories here (``build_agent``, ``open_envs``): this file
+is the one that joins the paper's modules, the envs (``envs``) and the run plumbing (``infra/``).
 Importing this file has no side effects.
 """
 
@@ -22,40 +24,40 @@ import sys
 import numpy as np
 import torch
 
+import config
+import envs
 import fast
 from agent import Agent
 # The settings, also importable from here (train.Config, train.parse_args, …):
-from config import (MODEL_FIELDS, RECIPES, RESUME_MUST_MATCH, SIZES, SUITE_SETTINGS, Config,  # noqa: F401
-                    parse_args, suite_settings)
-from infra import checkpoint
-from infra.cli import ConfigError, check_config, default_logdir
+from config import MODEL_FIELDS, RECIPES, RESUME_MUST_MATCH, SIZES, SUITE_SETTINGS, Config  # noqa: F401
+from infra import checkpoint, cli as run_cli
+from infra.cli import ConfigError, default_logdir
+from infra.device import bf16_is_fast, resolve_device, seed_everything
+from infra.dry_run import dry_run
 from infra.memory import keep_freed_memory
-from infra.run import NonFiniteUpdates, Run, Stopped, bf16_is_fast, dry_run, resolve_device, seed_everything
-
+from infra.run import NonFiniteUpdates, Run, Stopped
 
 def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.device,
                 discrete: bool = False) -> Agent:
     """The agent of ``cfg``: the Config's numbers become the modules' keyword arguments
     (``discrete``: the env's actions are one-hot over ``action_dim`` choices)."""
+    import baselines  # the baselines (paper §4) join the agent here, at its one seam
+
     model = {name: getattr(cfg, name) for name in MODEL_FIELDS}
-    model.update(rep_loss=cfg.rep_loss, r2_lambda=cfg.r2_lambda, free_nats=cfg.free_nats, unimix=cfg.unimix,
-                 bins=cfg.bins)
-    if cfg.rep_loss == "dreamerpro":
-        model["dreamerpro"] = dict(num_prototypes=cfg.pro_prototypes, proto_dim=cfg.pro_dim,
-                                   temperature=cfg.pro_temperature, sinkhorn_eps=cfg.pro_sinkhorn_eps,
-                                   sinkhorn_iters=cfg.pro_sinkhorn_iters, ema_fraction=cfg.pro_ema,
-                                   freeze_prototypes=cfg.pro_freeze, shift=cfg.shift_pad)
+    model.update(r2_lambda=cfg.r2_lambda, free_nats=cfg.free_nats, unimix=cfg.unimix, bins=cfg.bins,
+                 representation=baselines.representation_term(cfg))  # None: R2-Dreamer's L_R2
     behavior = dict(horizon=cfg.horizon, gamma=1 - 1 / cfg.discount_horizon, lam=cfg.return_lambda,
                     entropy=cfg.entropy, slow_fraction=cfg.slow_critic_fraction, slow_every=cfg.slow_critic_every,
                     unimix=cfg.unimix, bins=cfg.bins, ret_decay=cfg.return_decay, ret_low=cfg.return_low,
                     ret_high=cfg.return_high, actor_layers=cfg.actor_layers, critic_layers=cfg.critic_layers,
                     min_std=cfg.min_std, max_std=cfg.max_std)
     names = ("dyn", "rep", "r2", "reward", "cont", "policy", "value", "repval")
-    scales = {name: getattr(cfg, f"scale_{name}") for name in names if not (name == "r2" and cfg.rep_loss != "r2")}
+    scales = {name: getattr(cfg, f"scale_{name}") for name in names  # a baseline's term replaces L_R2
+              if name != "r2" or model["representation"] is None}
     amp = cfg.amp if cfg.amp is not None else bf16_is_fast(device)
     agent = Agent(obs_space, action_dim, discrete, model=model, behavior=behavior, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2),
                   eps=cfg.eps, agc=cfg.agc, agc_pmin=cfg.agc_pmin, warmup=cfg.warmup, amp=amp,
-                  loss_scales=scales, augment=cfg.augment, shift_pad=cfg.shift_pad).to(device)
+                  loss_scales=scales, transform=baselines.batch_transform(cfg)).to(device)
     if cfg.fast:  # the exact speed rewrites, on this agent's modules and optimiser only (fast/)
         fast.apply(agent)  # before compile_agent: dynamo traces the forms in place
     if cfg.compile if cfg.compile is not None else device.type == "cuda":
@@ -75,7 +77,7 @@ def train(cfg: Config) -> dict:
     if not cfg.logdir:
         cfg = dataclasses.replace(cfg, logdir=default_logdir(cfg, RECIPES, SIZES, suite_settings))
         print(f"run folder: {cfg.logdir}", file=sys.stderr)
-    with Run(cfg, build_agent, RESUME_MUST_MATCH) as run:
+    with Run(cfg, build_agent, open_envs, RESUME_MUST_MATCH) as run:
         if run.complete:
             print(f"the run in {run.logdir} is complete ({run.progress.step} frames): raise --steps to train "
                   "longer", file=sys.stderr)
@@ -187,6 +189,30 @@ def evaluate(agent, env, episodes: int, device: torch.device, stop=None, video: 
     return result
 
 
+# ------------------------------------------------------------------------------- the envs and the settings
+def open_envs(cfg: Config, seed: int, count: int, evaluation: bool = False) -> envs.VectorEnv:
+    """``count`` envs of the run's task, env i seeded seed + i, with the run's env settings
+    (``envs.env_kwargs``). ``evaluation``: the envs of ``evaluate``, whose episode k the
+    Distracting Control Suite distracts alike in every evaluation (suites/distracting.py)."""
+    schedule = (seed, count, cfg.eval_episodes) if evaluation else None
+    return envs.VectorEnv(cfg.task, seed, count, **envs.env_kwargs(cfg, schedule))
+
+
+def suite_settings(task: str) -> dict:
+    """The benchmark protocol of ``task``'s suite (``config.SUITE_SETTINGS``; {} for DMC)."""
+    return config.suite_settings(task, envs.check_task)
+
+
+def parse_args(argv=None) -> Config:
+    """``config.parse_args`` with the task names of ``envs`` (the suite protocols, ``--list-tasks``)."""
+    return config.parse_args(argv, suite_of=envs.check_task, list_tasks=envs.list_tasks)
+
+
+def check_config(cfg: Config, model_fields=MODEL_FIELDS) -> None:
+    """ConfigError (one line) for settings that cannot work, the task's own among them (``envs.check_config``)."""
+    run_cli.check_config(cfg, model_fields, check_task=envs.check_config)
+
+
 # ------------------------------------------------------------------------------- entry points
 def main(cfg: Config) -> dict:
     """Check ``cfg``, set up the process (threads, allocator, seeds), then train or dry-run."""
@@ -202,7 +228,7 @@ def main(cfg: Config) -> dict:
         print(f"benchmark protocol of {cfg.task}: " + ", ".join(f"{k} {v}" for k, v in protocol.items())
               + " (a --recipe and explicit flags override it)", file=sys.stderr)
     if cfg.dry_run:
-        return dry_run(cfg, build_agent)
+        return dry_run(cfg, build_agent, open_envs)
     return train(cfg)
 
 

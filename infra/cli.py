@@ -3,7 +3,8 @@ r"""The command line of train.py, generated from its ``Config`` dataclass; the d
 Every field becomes a ``--flag`` (underscores → hyphens) with the field's type, its choices and
 its help text (``field(..., metadata={"help": ...})``); booleans get ``--flag/--no-flag`` (a
 switch that is off by default, such as ``--dry-run``, just ``--flag``). ``--help`` groups the
-flags under the ``# --- section ---`` comments of the Config class, as the sheet reads. Settings
+flags by the sections the Config declares: the first field of each section names it
+(``field(..., section="title")``) and the fields after it, in the sheet's order, belong to it. Settings
 are applied in this order: the defaults, the benchmark protocol of the task's suite (Atari,
 Crafter and Memory Maze differ from DMC), the ``--recipe``, the ``--size`` preset, the explicit
 flags (which win). Bad input (unknown flag, bad choice, a word where a number belongs) is a
@@ -19,11 +20,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import hashlib
-import inspect
 import json
-import re
 
 
 class ConfigError(ValueError):
@@ -51,22 +49,21 @@ def _typed(kind):
     return convert
 
 
-def field(default, help_text, **kw):
-    """A Config field with its help text (and ``choices``) for the generated flag."""
-    return dataclasses.field(default=default, metadata={"help": help_text, **kw})
+def field(default, help_text, section: str | None = None, **kw):
+    """A Config field with its help text (and ``choices``) for the generated flag; ``section``:
+    the title of the ``--help`` group that this field opens (the fields after it join it)."""
+    metadata = {"help": help_text, **kw, **({"section": section} if section else {})}
+    return dataclasses.field(default=default, metadata=metadata)
 
 
-@functools.cache  # the Config's source is read once per process (sweeps parse thousands of runs)
-def sections(config_cls) -> list[tuple[str, list[str]]]:
-    """The Config's ``# --- title ---`` comments and the fields under each, in the sheet's order."""
-    groups, names = [], {item.name for item in dataclasses.fields(config_cls)}
-    for line in inspect.getsource(config_cls).splitlines():
-        header = re.match(r"\s*# --- (.+?) -*$", line)
-        name = re.match(r"\s*(\w+):", line)
-        if header:
-            groups.append((header.group(1), []))
-        elif name and name.group(1) in names and groups:
-            groups[-1][1].append(name.group(1))
+def sections(config_cls) -> list[tuple[str, tuple[str, ...]]]:
+    """The Config's sections and the fields of each, in the sheet's order: a field whose metadata
+    names a ``section`` opens it; the fields before the first such field are in ``other``."""
+    groups = []
+    for item in dataclasses.fields(config_cls):
+        if "section" in item.metadata or not groups:
+            groups.append((item.metadata.get("section", "other"), []))
+        groups[-1][1].append(item.name)
     return [(title, tuple(names)) for title, names in groups]
 
 
@@ -88,9 +85,7 @@ def parse_args(config_cls, presets: dict, preset_fields, argv=None, description:
                      usage="%(prog)s [-h] [--list-tasks] [--recipe NAME] [--task NAME] [--FLAG VALUE ...]")
     parser.add_argument("--list-tasks", action="store_true", help="print every task by suite and exit")
     fields = {item.name: item for item in dataclasses.fields(config_cls)}
-    grouped = sections(config_cls)
-    ungrouped = [name for name in fields if all(name not in group for _, group in grouped)]
-    for title, names in grouped + ([("other", ungrouped)] if ungrouped else []):
+    for title, names in sections(config_cls):
         group = parser.add_argument_group(title)
         for name in names:
             _add_flag(group, fields[name], name in preset_fields)
@@ -160,9 +155,11 @@ def check_positive(cfg, names) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be {kind}, got {value}")
 
 
-def check_config(cfg, model_fields) -> None:
+def check_config(cfg, model_fields, check_task=None) -> None:
     """ConfigError with one clear line for a value of train.py's ``Config`` that cannot work
-    (``model_fields``: the size preset's fields, all positive)."""
+    (``model_fields``: the size preset's fields, all positive; ``check_task``: optional
+    callable(cfg) that raises ValueError, in one line, for settings the task cannot work with,
+    such as ``envs.check_config``)."""
     if cfg.threads < 0:
         raise ConfigError(f"--threads must be 0 (torch's default) or more, got {cfg.threads}")
     check_positive(cfg, ("steps", "envs", "train_ratio", "batch_size", "batch_length", "action_repeat", "image_size",
@@ -183,10 +180,8 @@ def check_config(cfg, model_fields) -> None:
         raise ConfigError("--replay-capacity must hold at least batch_length + 1 steps per env")
     if cfg.rep_loss == "dreamerpro" and cfg.obs != "pixels":
         raise ConfigError("--rep-loss dreamerpro augments images: use it with --obs pixels")
-    import envs
-    from suites import distracting
-    try:
-        suite = envs.check_task(cfg.task)
-        distracting.check_config(cfg, suite)  # the extra, the background videos (docs/benchmarks.md)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
+    if check_task is not None:
+        try:
+            check_task(cfg)  # the task's name and its suite's settings (docs/benchmarks.md)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None

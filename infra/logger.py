@@ -15,6 +15,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from infra.checkpoint import CheckpointError
+
 
 class Logger:
     """metrics.jsonl (+ TensorBoard when installed) and the progress bar.
@@ -44,7 +46,6 @@ class Logger:
             with open(self.path, "a") as handle:
                 handle.write(json.dumps({"step": step, **metrics}) + "\n")
         except OSError as exc:
-            from infra.checkpoint import CheckpointError
             raise CheckpointError(f"could not append to {self.path}: {exc.strerror or exc}; the checkpoints are "
                                   "intact: free some space and run the same command again to resume") from None
         if self.writer is not None:

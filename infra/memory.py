@@ -1,11 +1,15 @@
-r"""Host memory: what can still be allocated (checked before a run starts: the replay fills lazily,
-so an OOM would come hours later), and the glibc allocator setting that keeps freed buffers."""
+r"""Memory: what can still be allocated, the check that the replay fits before a run starts (the
+replay fills lazily, so an OOM would come hours later), and the glibc allocator setting that
+keeps freed buffers."""
 
 from __future__ import annotations
 
 import os
 
 import torch
+
+from infra.cli import ConfigError
+from infra.replay_files import PersistentReplay
 
 
 def available_memory(device) -> int | None:
@@ -47,3 +51,14 @@ def keep_freed_memory() -> bool:
         return False
     m_trim_threshold, m_mmap_max = -1, -4  # from glibc's malloc.h
     return bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, 2**31 - 1))
+
+
+def check_replay_memory(cfg, spec: dict, device: torch.device) -> None:
+    """Stop now if the full replay cannot fit (it fills lazily, so the OOM would come hours later)."""
+    per_step = PersistentReplay.bytes_per_step(spec)
+    needed, free = cfg.replay_capacity // cfg.envs * cfg.envs * per_step, available_memory(device)
+    if free is not None and needed > free:
+        raise ConfigError(
+            f"the replay needs {needed / 2**30:.1f} GiB ({cfg.replay_capacity:,} transitions × {per_step:,} bytes) "
+            f"but {free / 2**30:.1f} GiB is available on {device}: lower --replay-capacity to at most "
+            f"{free // per_step:,} (or use --obs state, a smaller --image-size or --size)")

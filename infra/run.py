@@ -1,9 +1,11 @@
-r"""The run around Algorithm 1: folder, envs, resume, checkpoints, signals, logging, skip counting.
+r"""The run's lifecycle around Algorithm 1: start (or resume) it, evaluate, checkpoint, stop.
 
 ``train.train`` reads as the paper's loop; everything it needs that the paper does not describe
-sits behind the ``Run`` object here, whose methods say what they do:
+sits behind the ``Run`` object here, whose methods say what they do. What it runs on is passed
+in, never imported: the agent's and the envs' factories (``train.build_agent``,
+``train.open_envs``) and the Config fields a resume must keep:
 
-    with Run(cfg, build_agent) as run:          # folder checked and locked, checkpoint read, envs
+    with Run(cfg, build_agent, open_envs, must_match) as run:  # folder locked, checkpoint read, envs
         ...                                     # started, agent and replay built (and restored)
         run.evaluation_due() / run.evaluated(result)    # at frame 0 and every eval_every; checkpoint
         run.stop_if_signalled()                         # SIGINT/SIGTERM: checkpoint, then Stopped
@@ -18,12 +20,9 @@ docs/runs.md).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
-import math
 import os
-import random
 import signal
 import sys
 from pathlib import Path
@@ -32,12 +31,15 @@ import numpy as np
 import torch
 
 from infra import checkpoint
-from infra.cli import ConfigError
+from infra.device import resolve_device, to_device
 from infra.files import atomic_write
+from infra.lock import LogdirLock
 from infra.logger import Logger
-from infra.memory import available_memory
+from infra.memory import check_replay_memory
 from infra.replay_files import PersistentReplay
-from infra.signals import IgnoreStopSignals, StopSignals
+from infra.run_envs import env_seed, env_setup_errors, eval_env_count, start_envs
+from infra.signals import StopSignals
+from infra.video import side_by_side, write_video
 from replay import replay_spec
 
 
@@ -68,112 +70,6 @@ class Progress:
     skips_in_a_row: int = 0  # consecutive updates skipped for a non-finite loss or gradient
 
 
-# ------------------------------------------------------------------------------- checks
-def resolve_device(name: str) -> torch.device:
-    """``--device`` → torch.device ("auto": CUDA when a GPU is visible); ConfigError otherwise."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise ConfigError(f"unknown --device {name!r}: use auto, cpu, cuda or cuda:N") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {name} asked for CUDA, but no GPU is visible: use --device cpu")
-    if device.type not in ("cpu", "cuda"):
-        raise ConfigError(f"unsupported --device {name!r}: use auto, cpu, cuda or cuda:N")
-    return device
-
-
-def bf16_is_fast(device: torch.device) -> bool:
-    """Whether bf16 autocast speeds the update up on ``device``: on CUDA, and on CPUs with bf16
-    matrix units (AMX or AVX512-BF16, as ``torch.cpu.get_capabilities()`` reports). On a CPU
-    without them bf16 is emulated and slower than float32 (docs/speed.md)."""
-    if device.type == "cuda":
-        return True
-    capabilities = torch.cpu.get_capabilities() if hasattr(torch.cpu, "get_capabilities") else {}
-    return bool(capabilities.get("amx_bf16") or capabilities.get("avx512_bf16"))
-
-
-def check_replay_memory(cfg, spec: dict, device: torch.device) -> None:
-    """Stop now if the full replay cannot fit (it fills lazily, so the OOM would come hours later)."""
-    per_step = PersistentReplay.bytes_per_step(spec)
-    needed, free = cfg.replay_capacity // cfg.envs * cfg.envs * per_step, available_memory(device)
-    if free is not None and needed > free:
-        raise ConfigError(
-            f"the replay needs {needed / 2**30:.1f} GiB ({cfg.replay_capacity:,} transitions × {per_step:,} bytes) "
-            f"but {free / 2**30:.1f} GiB is available on {device}: lower --replay-capacity to at most "
-            f"{free // per_step:,} (or use --obs state, a smaller --image-size or --size)")
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-# ------------------------------------------------------------------------------- envs
-@contextlib.contextmanager
-def env_setup_errors():
-    """A failure to start the envs or render their first frame (infra/rendering.py says which
-    packages or MUJOCO_GL a missing rendering backend needs, in one line) becomes a ConfigError."""
-    try:
-        yield
-    except (RuntimeError, ImportError, OSError) as exc:
-        raise ConfigError((str(exc).strip().splitlines() or [type(exc).__name__])[0]) from None
-
-
-def open_envs(cfg, seed: int, count: int, evaluation: bool = False):
-    """``count`` envs of the task, env i seeded seed + i; their worker processes ignore SIGINT and
-    SIGTERM (the main process checkpoints, then closes them). ``evaluation``: the envs of
-    ``train.evaluate``, whose episode k the Distracting Control Suite distracts alike in every
-    evaluation (suites/distracting.py)."""
-    import envs
-    kwargs = env_kwargs(cfg, (seed, count, cfg.eval_episodes) if evaluation else None)
-    with env_setup_errors(), IgnoreStopSignals():
-        return envs.VectorEnv(cfg.task, seed, count, **kwargs)
-
-
-def env_kwargs(cfg, evaluation: tuple | None = None) -> dict:
-    """``envs.make_env``'s keyword arguments for the run's task (all but task and seed): the
-    observation, image size, action repeat, rendering and, on the Distracting Control Suite, the
-    run's distraction (``evaluation``: ``suites.distracting.from_config``'s)."""
-    import envs
-    kwargs = dict(obs=cfg.obs, size=(cfg.image_size, cfg.image_size), action_repeat=cfg.action_repeat,
-                  fast_render=cfg.fast_render)
-    if envs.check_task(cfg.task) == "distracting":
-        from suites import distracting
-        kwargs["distraction"] = distracting.from_config(cfg, evaluation)
-    return kwargs
-
-
-def eval_env_count(episodes: int, envs: int) -> int:
-    """How many envs an evaluation of ``episodes`` opens: it plays rounds of one episode per env.
-
-    The smallest count from min(episodes, envs) up to 2·envs that divides ``episodes`` (no
-    episode played only to be dropped: 10 episodes with 4 envs take 5 envs and 2 rounds, not 4
-    envs and 3 rounds of which 2 episodes are wasted); where none does, the fewest envs that
-    play the same number of rounds as min(episodes, envs) (9 episodes, 4 envs: 3 rounds of 3).
-    """
-    low = min(episodes, envs)
-    rounds = math.ceil(episodes / low)
-    return next((n for n in range(low, min(episodes, 2 * envs) + 1) if episodes % n == 0),
-                math.ceil(episodes / rounds))
-
-
-def env_seed(cfg, step: int) -> int:
-    """Seed of env 0: ``seed`` for a fresh run. The envs' state cannot be checkpointed, so a run
-    resumed at frame ``step`` starts new episodes, from a seed drawn from (seed, step) so that
-    it does not replay the episodes the run began with."""
-    if step == 0:
-        return cfg.seed
-    return int(np.random.SeedSequence([cfg.seed, step]).generate_state(1)[0] % 2**30)
-
-
-def to_device(data: dict, device: torch.device) -> dict:
-    """numpy or torch arrays → tensors on the device (images stay uint8)."""
-    return {key: torch.as_tensor(value).to(device, non_blocking=True) for key, value in data.items()}
-
-
 def report_model(cfg, agent) -> None:
     """Print the config and the parameter counts to stderr."""
     print(json.dumps(dataclasses.asdict(cfg)), file=sys.stderr)
@@ -191,19 +87,21 @@ class Run:
     """Everything around Algorithm 1 for one run folder; a context manager (see the module docstring).
 
     Args:
-        cfg: the run's ``train.Config``.
-        build_agent: callable(cfg, obs_space, action_dim, device) → Agent.
+        cfg: the run's ``config.Config``.
+        build_agent: callable(cfg, obs_space, action_dim, device, discrete) → Agent.
+        open_envs: callable(cfg, seed, count, evaluation=False) → a vector env of the task
+            (``train.open_envs``); ``evaluation``: the envs of ``train.evaluate``.
         must_match: Config fields a resumed run must share with its checkpoint.
     """
 
-    def __init__(self, cfg, build_agent, must_match):
+    def __init__(self, cfg, build_agent, open_envs, must_match):
         self.cfg, self.device = cfg, resolve_device(cfg.device)
         assert cfg.logdir, "train.train names the run folder (infra.cli.default_logdir)"
         self.logdir = checkpoint.check_logdir(Path(cfg.logdir))
         self.config = dataclasses.asdict(cfg)
         self.must_match, self.saved, self.complete = must_match, None, False  # read in __enter__, once locked
         self.progress = Progress()  # next_log 0: the first update writes a train record
-        self.build_agent = build_agent
+        self.build_agent, self.open_envs = build_agent, open_envs
         self.train_envs = self.eval_envs = self.logger = self._lock = None
         self.result, self.scores, self.saved_at = {}, np.zeros(cfg.envs), None
         self.current = self.previous = None  # checkpoint.summary of checkpoint.pt, checkpoint-previous.pt
@@ -239,9 +137,9 @@ class Run:
     def _start(self) -> None:
         """Envs, agent and replay (restored from the checkpoint), then the run folder's first write."""
         cfg, p = self.cfg, self.progress
-        self.train_envs = open_envs(cfg, env_seed(cfg, p.step), cfg.envs)
-        self.eval_envs = open_envs(cfg, env_seed(cfg, p.step), eval_env_count(cfg.eval_episodes, cfg.envs),
-                                    evaluation=True)
+        self.train_envs = start_envs(self.open_envs, cfg, env_seed(cfg, p.step), cfg.envs)
+        self.eval_envs = start_envs(self.open_envs, cfg, env_seed(cfg, p.step),
+                                    eval_env_count(cfg.eval_episodes, cfg.envs), evaluation=True)
         with env_setup_errors():
             self.obs = self.train_envs.reset()  # new episodes, after a resume too (env state is not saved)
         envs_ = self.train_envs
@@ -405,132 +303,3 @@ class Run:
         return NonFiniteUpdates(
             f"{p.skips_in_a_row} consecutive updates had a non-finite loss or gradient (frame {p.step}, "
             f"after {updates} good updates): saved the last batch to {path}; {advice}")
-
-
-class LogdirLock:
-    """An exclusive lock on ``logdir``/.lock for the life of the run, taken before anything in the
-    folder is read: a second train.py on the same folder stops with one line (a ConfigError)
-    instead of resuming from a checkpoint the first one is about to replace, or writing over its
-    files. Taking it creates the folder and the (empty) lock file if they are missing;
-    ``release`` removes what it created unless ``keep`` was called (the run wrote there)."""
-
-    def __init__(self, logdir: Path):
-        import fcntl
-        self.path, self.created, self.kept = logdir / ".lock", [], False
-        for _ in range(10):  # again if a run that gave up removed the lock file meanwhile
-            missing, probe = [], logdir.absolute()
-            while not probe.exists() and probe != probe.parent:
-                missing.append(probe)
-                probe = probe.parent
-            logdir.mkdir(parents=True, exist_ok=True)
-            self.created += [folder for folder in reversed(missing) if folder not in self.created]  # outer first
-            fresh = not self.path.exists()
-            try:
-                self.handle = open(self.path, "a")  # "a": an existing lock file stays as it is
-            except FileNotFoundError:
-                continue
-            except OSError as exc:  # a folder named .lock, say
-                self.release()
-                raise ConfigError(f"cannot open the lock file {self.path} ({exc.strerror}): move it away, or use "
-                                  "another --logdir") from None
-            if fresh and self.path not in self.created:
-                self.created.append(self.path)
-            try:
-                fcntl.flock(self.handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:  # the lock file is the other run's now: nothing is removed
-                self.handle.close()
-                raise ConfigError(f"another train.py is running in {logdir}: wait for it, or use another "
-                                  "--logdir") from None
-            try:
-                if os.stat(self.path).st_ino == os.fstat(self.handle.fileno()).st_ino:
-                    return  # locked, and the file still has this name
-            except FileNotFoundError:
-                pass
-            self.handle.close()
-        raise ConfigError(f"could not lock {self.path}: its lock file keeps disappearing")
-
-    def keep(self) -> None:
-        """The run writes into the folder from now on: ``release`` removes nothing."""
-        self.kept = True
-
-    def release(self) -> None:
-        """Unlock; remove what taking the lock created (the lock file, then new folders, innermost
-        first) unless ``keep`` was called."""
-        handle = getattr(self, "handle", None)
-        if not self.kept:
-            for path in reversed(self.created):
-                try:
-                    path.rmdir() if path.is_dir() else path.unlink()
-                except OSError:  # a folder something else has written into meanwhile stays
-                    pass
-        if handle is not None:
-            handle.close()
-
-
-def dry_run(cfg, build_agent) -> dict:
-    """Render one observation, run two full updates on a batch made of it, report the time of
-    each (the first includes one-time allocation); NonFiniteUpdates if a loss is not finite."""
-    import time
-    from replay import Replay
-    device = resolve_device(cfg.device)
-    env = open_envs(cfg, cfg.seed, 1)
-    try:
-        with env_setup_errors():
-            obs = env.reset()
-    finally:
-        env.close()
-    agent = build_agent(cfg, env.obs_space, env.action_dim, device, env.discrete)
-    report_model(cfg, agent)
-    spec = replay_spec(env.obs_space, env.action_dim, cfg.stoch, cfg.classes, cfg.deter)
-    if "image" in obs:
-        image = obs["image"][0]
-        print(f"rendered one observation: image {image.shape} {image.dtype}, mean {image.mean():.1f}", file=sys.stderr)
-    replay = Replay(cfg.batch_length + 1, 1, spec, device=device, seed=cfg.seed)
-    state = agent.initial_state(1, device)
-    obs_t = to_device(obs, device)
-    for _ in range(cfg.batch_length + 1):
-        action, state = agent.act(obs_t, state)
-        replay.add({**obs_t, "action": action, "stoch": state[0], "deter": state[1]})
-    sample = replay.sample(cfg.batch_size, cfg.batch_length)
-    times = []
-    for _ in range(2):  # the first update includes one-time allocation (and compilation)
-        start = time.perf_counter()
-        metrics, _, _ = agent.update(sample)
-        times.append(time.perf_counter() - start)
-    print(f"update time: first {times[0]:.2f} s, second {times[1]:.2f} s "
-          f"(B={cfg.batch_size}, T={cfg.batch_length}, device {device}); loss {metrics['loss/total']:.3f}",
-          file=sys.stderr)
-    bad = sorted(name for name, value in metrics.items() if name.startswith("loss/") and not math.isfinite(float(value)))
-    if bad or not bool(metrics["opt/finite"]):
-        raise NonFiniteUpdates(f"the dry run's update is not finite ({', '.join(bad) or 'gradient'}): "
-                               "check the settings (a --lr or loss scale too large?)")
-    return {"update_seconds": times[-1], **metrics}
-
-
-def side_by_side(views: np.ndarray | None, renders: np.ndarray, gap: int = 4) -> np.ndarray:
-    r"""Video frames: the agent's (T, h, w, 3) views, each pixel repeated to the renders' height,
-    left of the (T, H, W, 3) renders of the same states, with a ``gap``-pixel white bar between.
-    Without views (a state-observation run) the renders alone."""
-    if views is None:
-        return renders
-    scale = max(1, renders.shape[1] // views.shape[1])
-    views = views.repeat(scale, 1).repeat(scale, 2)
-    height = max(views.shape[1], renders.shape[1])
-    pad = lambda x: np.pad(x, ((0, 0), (0, height - x.shape[1]), (0, 0), (0, 0)))  # noqa: E731
-    bar = np.full((len(renders), height, gap, 3), 255, np.uint8)
-    return np.concatenate([pad(views), bar, pad(renders)], axis=2)
-
-
-def write_video(stem: Path, frames: np.ndarray, fps: int = 25) -> Path:
-    r"""Write (T, H, W, 3) uint8 frames as ``stem``.mp4 (imageio with its ffmpeg) or, where ffmpeg
-    is missing, ``stem``.gif."""
-    import imageio.v2 as imageio
-    frames = np.asarray(frames)
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        path = stem.with_suffix(".mp4")
-        imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1)
-    except Exception:  # no ffmpeg plugin or binary: an animated GIF needs only pillow
-        path = stem.with_suffix(".gif")
-        imageio.mimwrite(path, list(frames), duration=1 / fps, loop=0)
-    return path

@@ -13,7 +13,7 @@ import importlib
 
 import numpy as np
 
-from infra import rendering
+from suites import rendering
 
 FLAGS = ("is_first", "is_last", "is_terminal")  # the bool keys of every observation
 

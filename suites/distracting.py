@@ -41,7 +41,7 @@ import types
 
 import numpy as np
 
-from infra import rendering
+from suites import rendering
 from suites import import_suite, patch_dm_control_numpy
 
 PREFIX = "dcs_"  # dcs_<DMC task>: the suite's task names
@@ -152,7 +152,7 @@ def check(distraction: Distraction) -> None:
                          f"{needed} (<video>/<frame>.jpg, as DAVIS 2017's JPEGImages/480p)")
 
 
-FLAGS = {"distraction": "color,camera", "distraction_difficulty": "easy",  # config.Config's fields
+FLAGS = {"distraction": "camera,color", "distraction_difficulty": "easy",  # config.Config's fields
          "distraction_dynamic": False, "distraction_videos": ""}  # of this suite, their defaults
 
 

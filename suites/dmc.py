@@ -6,9 +6,11 @@ suite task from pixels or state, and the same physics for DMC-Subtle's edited mo
 
 from __future__ import annotations
 
+import difflib
+
 import numpy as np
 
-from infra import rendering
+from suites import rendering
 from suites import FLAGS, check_action, check_obs_args, check_size, import_suite, patch_dm_control_numpy
 from suites import distracting
 from suites.dmc_subtle import SUBTLE_TASKS, load_subtle
@@ -28,6 +30,12 @@ def parse_name(name: str) -> tuple[str, str] | None:
     None when the name is not a dm_control suite task."""
     return next(((d, t) for d, t in suite_tasks() if name == f"{d}_{t}"), None)
 
+
+def unknown_task(name: str) -> ValueError:
+    """The one-line error for a name that is no dm_control suite task, with the closest ones."""
+    close = difflib.get_close_matches(name, [f"{d}_{t}" for d, t in suite_tasks()], n=3, cutoff=0.5)
+    hint = f"; did you mean {', '.join(close)}?" if close else ""
+    return ValueError(f"{name!r} is not a dm_control suite task (<domain>_<task>){hint}")
 
 
 CAMERAS = {"quadruped": 2, "fish": 3}  # the camera of these domains; camera 0 of the others
@@ -77,11 +85,10 @@ class DMCEnv:
         if task in SUBTLE_TASKS:
             self._env, domain = load_subtle(suite, task, seed)
         else:
-            parsed = parse_name(task[len(distracting.PREFIX):] if distracted else task)
+            name = task[len(distracting.PREFIX):] if distracted else task
+            parsed = parse_name(name)
             if parsed is None:
-                from envs import check_task
-                check_task(task)  # raises the one-line error with close matches
-                raise ValueError(f"{task!r} is not a dm_control task")
+                raise unknown_task(name)
             domain, task_name = parsed
             if distracted:  # the same task through the Distracting Control Suite's package
                 self._env = distracting.load(domain, task_name, seed,

@@ -34,7 +34,7 @@ to register gym ids (and fails without it), and ``memory_maze.gym_wrappers`` sub
 ``gym.Env``; neither is used here. For the length of the import the package is handed a stand-in
 ``gym`` (``Env`` and ``Space`` classes, a ``spaces`` module and a ``register`` that does
 nothing), unless a real gym is imported already, so gym is neither needed nor loaded. MuJoCo's
-GL backend is chosen (``infra.rendering.select_backend``) before the package imports dm_control
+GL backend is chosen (``suites.rendering.select_backend``) before the package imports dm_control
 (the package itself would set ``MUJOCO_GL=egl``). Below 64 px the package's target-colour border
 covers the whole image, so sizes under 64 are refused.
 """

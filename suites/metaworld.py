@@ -11,7 +11,7 @@ import warnings
 
 import numpy as np
 
-from infra import rendering
+from suites import rendering
 from suites import FLAGS, check_action, check_obs_args, check_size, import_suite
 
 PAPER_VERSION = "3.0.0"  # the metaworld release of the paper's runs

@@ -1,4 +1,4 @@
-r"""Tests of infra/rendering.py: the GL backend choice, its errors, and a silent exit.
+r"""Tests of suites/rendering.py: the GL backend choice, its errors, and a silent exit.
 
 The exit tests run scripts in fresh processes, because what they check (the order in which
 the libraries' exit handlers tear down EGL) happens only when a process ends.
@@ -12,7 +12,7 @@ import textwrap
 import pytest
 
 import envs
-from infra import rendering
+from suites import rendering
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -188,10 +188,10 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.i
 @pytest.mark.parametrize("device", DEVICES)
 def test_replay_on_device_and_in_host_memory_give_the_same_batches(tmp_path, device):
     """``--replay-on-device`` samples on the training device; ``--no-replay-on-device`` samples in host
-    memory and copies the batch over (``infra.run.to_device``), and the update's posteriors are written
+    memory and copies the batch over (``infra.device.to_device``), and the update's posteriors are written
     back across devices. Both must give the same batches, bit for bit, through wrap-around and write-back."""
     from infra.replay_files import PersistentReplay
-    from infra.run import to_device
+    from infra.device import to_device
 
     device = torch.device(device)
     length, batch, steps = 30, 5, 8

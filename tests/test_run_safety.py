@@ -250,7 +250,7 @@ def alive(pid: int) -> bool:
 TWO_ENVS = r'''
 import sys, time
 sys.path.insert(0, {root!r})
-from infra.vector_env import VectorEnv
+from envs import VectorEnv
 if __name__ == "__main__":
     env = VectorEnv("synthetic_dot", 0, 2, size=(16, 16))
     env.reset()

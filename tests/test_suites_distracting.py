@@ -365,7 +365,7 @@ def test_train_evaluate_gives_episode_k_the_same_distraction_in_every_evaluation
 
 @needs_extra
 def test_open_envs_gives_evaluation_envs_the_schedule_and_training_envs_the_run_seed():
-    from infra.run import open_envs
+    from train import open_envs
 
     cfg = train.Config(task="dcs_cartpole_balance", eval_episodes=2, distraction="color")
     evaluation, training = open_envs(cfg, 5, 1, evaluation=True), open_envs(cfg, 5, 1)
@@ -461,7 +461,7 @@ def test_the_picture_tool_draws_every_difficulty_and_times_the_settings(tmp_path
 
 def test_the_tools_make_a_runs_env_with_its_distraction_and_rendering(monkeypatch):
     """tools/_run (video, saliency) builds the env of a dcs_ run with the run's distraction and
-    fast_render, as train.py's envs (infra.run.env_kwargs), not the suite's defaults."""
+    fast_render, as train.py's envs (envs.env_kwargs), not the suite's defaults."""
     from tools import _run
     seen = {}
     monkeypatch.setattr(envs, "make_env", lambda task, seed, **kwargs: seen.update(task=task, seed=seed, **kwargs))

@@ -256,7 +256,7 @@ def test_a_second_trainer_on_the_same_folder_stops_with_one_line(tmp_path, capsy
 
 def test_video_frames_put_the_agents_view_beside_the_render():
     """Each video frame: the view with each pixel repeated, a white bar, the render of the same step."""
-    from infra.run import side_by_side
+    from infra.video import side_by_side
     rng = np.random.default_rng(0)
     views = rng.integers(0, 256, (3, 8, 8, 3), dtype=np.uint8)
     renders = rng.integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
@@ -275,7 +275,7 @@ def test_evaluation_envs_waste_no_episode_where_a_count_allows():
     """An evaluation plays rounds of one episode per env: the count opened never takes more rounds
     than min(episodes, envs) envs would, and plays no episode only to drop it whenever a count
     between min(episodes, envs) and 2·envs divides the episodes."""
-    from infra.run import eval_env_count
+    from infra.run_envs import eval_env_count
     assert eval_env_count(10, 4) == 5 and eval_env_count(5, 4) == 5 and eval_env_count(10, 16) == 10
     assert eval_env_count(100, 4) == 4 and eval_env_count(9, 4) == 3 and eval_env_count(1, 1) == 1
     for episodes in range(1, 41):

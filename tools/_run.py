@@ -54,7 +54,7 @@ class LoadedRun:
 def resolve_device(name: str) -> torch.device:
     """``--device`` (cpu, cuda, cuda:N, auto) → torch.device; a ToolError for one that is not there."""
     from infra.cli import ConfigError
-    from infra.run import resolve_device as resolve
+    from infra.device import resolve_device as resolve
     try:
         return resolve(name)
     except ConfigError as exc:
@@ -93,12 +93,11 @@ def read_config(path: Path, device: str = "cpu"):
 
 
 def make_env(cfg, seed: int):
-    """One env of the run's task as train.py makes it (``envs.make_env`` with the run's rendering
-    and distraction settings, ``infra.run.env_kwargs``); a ToolError when it cannot start."""
+    """One env of the run's task as train.py makes it (``envs.make_env`` with the run's env
+    settings, ``envs.env_kwargs``: rendering, distraction); a ToolError when it cannot start."""
     import envs
-    from infra.run import env_kwargs
     try:
-        return envs.make_env(cfg.task, seed, **env_kwargs(cfg))
+        return envs.make_env(cfg.task, seed, **envs.env_kwargs(cfg))
     except (ValueError, RuntimeError, ImportError, OSError) as exc:
         raise ToolError(f"cannot make the run's env {cfg.task!r}: "
                         f"{(str(exc).strip().splitlines() or [type(exc).__name__])[0]}") from None

@@ -46,13 +46,14 @@ def evaluate_run(path: Path, episodes: int, envs: int, seed: int | None, device:
     for the mean (mean ± 1.96·std/√n), the success rate (Meta-World) and the last logged return."""
     import train
     from infra.cli import ConfigError
-    from infra.run import eval_env_count, open_envs
+    from infra.run_envs import env_setup_errors, eval_env_count
 
     run = _run.load_run(path, device)
     cfg = dataclasses.replace(run.cfg, eval_episodes=episodes)
     env_seed = cfg.seed + UNPLAYED_SEEDS if seed is None else seed
     try:
-        env = open_envs(cfg, env_seed, eval_env_count(episodes, envs), evaluation=True)
+        with env_setup_errors():
+            env = train.open_envs(cfg, env_seed, eval_env_count(episodes, envs), evaluation=True)
     except ConfigError as exc:
         raise ToolError(f"cannot make the run's env {cfg.task!r}: {exc}") from None
     torch.manual_seed(env_seed)  # the posterior's latent samples: the same seed, the same numbers

@@ -36,14 +36,12 @@ VIDEOS = (".mp4", ".gif")
 def greedy_episode(run, seed: int, size: int) -> tuple[np.ndarray, dict]:
     r"""One greedy episode of ``run``'s agent: the video frames (T, H, W', 3) uint8 and the result
     of ``train.evaluate`` (``eval/return``, ``eval/length``, ``eval/success`` on Meta-World)."""
-    import envs
     import train
-    from infra.run import side_by_side
+    from infra.video import side_by_side
 
     cfg = run.cfg
     try:
-        env = envs.VectorEnv(cfg.task, seed, 1, obs=cfg.obs, size=(cfg.image_size, cfg.image_size),
-                             action_repeat=cfg.action_repeat, fast_render=cfg.fast_render)
+        env = train.open_envs(cfg, seed, 1)  # the run's env settings (envs.env_kwargs), distraction included
     except (ValueError, RuntimeError, ImportError, OSError) as exc:
         raise ToolError(f"cannot make the run's env {cfg.task!r}: "
                         f"{(str(exc).strip().splitlines() or [type(exc).__name__])[0]}") from None
@@ -90,7 +88,7 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    from infra.run import write_video
+    from infra.video import write_video
 
     args = build_parser().parse_args(argv)
     for name in ("fps", "count", "dpi"):

@@ -1,4 +1,4 @@
-r"""N environments of ``envs.make_env`` stepped together, each in its own process.
+r"""N environments stepped together, each in its own process (``envs.VectorEnv`` binds ``envs.make_env``).
 
 Built on gymnasium's vector envs with autoreset mode NEXT_STEP, which is Dreamer's reset
 semantics: after env i returned is_last, the next ``step`` resets it and returns its reset
@@ -11,20 +11,19 @@ import functools
 
 import numpy as np
 
-from infra import rendering
+from suites import rendering
 
 
-def _make_gym_env(task: str, seed: int, make_env_kwargs: dict):
-    """Build ``envs.make_env(task, seed, **make_env_kwargs)`` wrapped as a gymnasium.Env.
+def _make_gym_env(make_env, seed: int):
+    """Build ``make_env(seed)`` wrapped as a gymnasium.Env.
 
     Module-level (not a lambda) so that it pickles into spawned worker processes.
     """
     import gymnasium
 
-    import envs
-
     class DictObsEnv(gymnasium.Env):
-        """gymnasium view of an env of ``envs``; the observation is the whole obs dict.
+        """gymnasium view of an env of the observation-dict interface (``envs``); the observation
+        is the whole obs dict.
 
         ``step`` returns terminated = is_terminal and truncated = is_last and not
         is_terminal, so gymnasium's NEXT_STEP autoreset resets the env on the call after an
@@ -35,7 +34,7 @@ def _make_gym_env(task: str, seed: int, make_env_kwargs: dict):
 
         def __init__(self):
             """Build the wrapped env and its gymnasium spaces."""
-            self.env = envs.make_env(task, seed, **make_env_kwargs)
+            self.env = make_env(seed)
             spaces = gymnasium.spaces
             obs_spaces = {}
             for key, (shape, dtype) in self.env.obs_space.items():
@@ -119,7 +118,7 @@ def _start_quiet_resource_tracker() -> None:
 
 
 class VectorEnv:
-    """N environments stepped together; env i is ``envs.make_env(task, seed + i, **kwargs)``.
+    """N environments stepped together; env i is ``make_env(seed + i)``.
 
     Uses gymnasium's ``AsyncVectorEnv`` (one process per env, "spawn" start method so no
     OpenGL or torch state is inherited) for num_envs > 1 and ``SyncVectorEnv`` in-process for
@@ -129,24 +128,20 @@ class VectorEnv:
     ``reset()`` and ``step(actions)`` return a dict of arrays with leading dimension N.
     """
 
-    def __init__(self, task: str, seed: int, num_envs: int = 1, context: str = "spawn",
-                 **make_env_kwargs):
+    def __init__(self, make_env, seed: int, num_envs: int = 1, context: str = "spawn"):
         """Start the envs.
 
         Args:
-            task: task name (see ``envs.list_tasks()``).
+            make_env: callable(seed) → env of the observation-dict interface; it must pickle
+                (a module-level function or a ``functools.partial`` of one) to reach the workers.
             seed: seed of env 0; env i gets seed + i.
             num_envs: number of envs N >= 1.
             context: multiprocessing start method for the workers ("spawn", "forkserver"
                 or "fork"); spawn re-imports the main module, which must not have side
                 effects at import.
-            **make_env_kwargs: obs, size, action_repeat, fast_render (see ``envs.make_env``).
         """
-        import envs
-
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
-        envs.check_task(task)
         # Chosen here, before any worker starts: the workers inherit MUJOCO_GL.
         rendering.select_backend()
         import gymnasium
@@ -154,8 +149,7 @@ class VectorEnv:
 
         self.num_envs = int(num_envs)
         self._pending = None  # the actions of a step under way (step_async without its step_wait)
-        env_fns = [functools.partial(_make_gym_env, task, seed + index, dict(make_env_kwargs))
-                   for index in range(self.num_envs)]
+        env_fns = [functools.partial(_make_gym_env, make_env, seed + index) for index in range(self.num_envs)]
         if self.num_envs == 1:
             self._vec = gymnasium.vector.SyncVectorEnv(
                 env_fns, autoreset_mode=AutoresetMode.NEXT_STEP)
