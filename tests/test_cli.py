@@ -19,16 +19,6 @@ TINY = ["--task", "synthetic_dot", "--size", "debug", "--envs", "1", "--batch-si
         "--image-size", "16", "--replay-capacity", "400"]
 
 
-@pytest.fixture(autouse=True)
-def fast_forms_as_they_were():
-    """train.main switches the fast forms on for the whole process: put them back as they were,
-    so that later test files see the plain forms they expect."""
-    import fast
-    was = fast.is_enabled()
-    yield
-    fast.enable(was)
-
-
 # ------------------------------------------------------------------------------ recipes
 def test_recipes_apply_before_the_size_preset_and_the_flags():
     paper = train.parse_args([])
@@ -88,6 +78,16 @@ def test_default_run_folder_is_the_runs_identity():
                folder("--deter", "1024"), folder("--recipe", "cpu", "--lr", "1e-4")]
     assert len(set(changed)) == len(changed) and all(re.search(r"-[0-9a-f]{8}$", name) for name in changed)
     assert folder("--lr", "1e-4") == folder("--lr", "0.0001")
+
+
+def test_the_distraction_types_name_one_run_in_any_order():
+    """--distraction is a set: its order and repeats do not make another run folder."""
+    dcs = ("--task", "dcs_walker_walk", "--distraction")
+    assert folder(*dcs, "camera,color") == folder(*dcs, "color,camera") == folder(*dcs, " color, camera,color") \
+        == folder("--task", "dcs_walker_walk")  # the default types
+    assert folder(*dcs, "background,color") == folder(*dcs, "color,background") != folder(*dcs, "color")
+    assert train.Config(distraction="color,camera,color").distraction == "camera,color"
+    assert train.parse_args([*dcs, "color,background"]).distraction == "background,color"
     assert folder("--recipe", "cpu", "--lr", str(train.RECIPES["cpu"]["lr"])) == folder("--recipe", "cpu")
 
 
@@ -132,6 +132,28 @@ def test_help_is_grouped_like_the_sheet_with_one_default_each(capsys):
     for entry in helps:
         assert len(re.findall(r"\(default", " ".join(entry.split()))) <= 1, entry
     assert "--no-dry-run" not in text and "--dry-run" in text
+
+
+SHEET_SECTIONS = ["the run", "data and the train ratio (paper §3, Algorithm 1)",
+                  "world model and representation (paper §2–3)", "loss scales (paper §3: L = Σ scale · term)",
+                  "behaviour learning in imagination (paper §3; DreamerV3)",
+                  "DreamerPro, the prototype baseline (paper §4; its official settings)", "optimisation (paper §3)",
+                  "model sizes: filled from the --size preset unless given (paper §4)",
+                  "engineering: the same method, faster or safer (docs/speed.md, docs/runs.md)",
+                  "Distracting Control Suite (docs/benchmarks.md)"]
+
+
+def test_help_groups_are_the_sections_the_fields_declare(capsys):
+    """--help's headings, in order, are the sheet's sections; they come from the fields' metadata,
+    so a Config without source text (made at run time) is grouped the same way."""
+    with pytest.raises(SystemExit):
+        train.parse_args(["--help"])
+    headings = re.findall(r"^(\S.*):$", capsys.readouterr().out, re.MULTILINE)
+    assert headings == ["options", *SHEET_SECTIONS]
+    made = dataclasses.make_dataclass("Made", [
+        ("first", int, cli.field(1, "one", section="A")), ("second", int, cli.field(2, "two")),
+        ("third", int, cli.field(3, "three", section="B"))], frozen=True)
+    assert cli.sections(made) == [("A", ("first", "second")), ("B", ("third",))]
 
 
 # ------------------------------------------------------------------------------ bad input

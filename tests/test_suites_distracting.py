@@ -13,6 +13,7 @@ import math
 import os
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -474,3 +475,35 @@ def test_the_tools_make_a_runs_env_with_its_distraction_and_rendering(monkeypatc
     seen.clear()
     _run.make_env(train.parse_args(["--task", "walker_stand"]), 0)
     assert "distraction" not in seen and seen["fast_render"] is False
+
+
+def test_a_runs_tools_rebuild_the_training_envs_settings(monkeypatch):
+    """Training (train.open_envs), the tools that make one env (tools/_run: saliency, correlation)
+    and tools/video.py all build a dcs_ run's env from envs.env_kwargs: the same distraction,
+    rendering and image settings (only evaluation envs add their episode schedule)."""
+    from tools import _run, video
+    built = []
+
+    class Recorder:
+        def __init__(self, task, seed, count=1, **kwargs):
+            built.append((task, seed, kwargs))
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(envs, "VectorEnv", Recorder)
+    monkeypatch.setattr(envs, "make_env", lambda task, seed, **kwargs: Recorder(task, seed, **kwargs))
+    monkeypatch.setattr(train, "evaluate", lambda *args, **kwargs: {"frames": None, "renders": np.zeros((1, 4, 4, 3))})
+    cfg = train.parse_args(["--task", "dcs_cheetah_run", "--distraction", "color,background", "--distraction-dynamic",
+                            "--distraction-difficulty", "hard", "--distraction-videos", "/data/480p", "--fast-render",
+                            "--image-size", "48", "--action-repeat", "4"])
+    train.open_envs(cfg, 7, 2)
+    _run.make_env(cfg, 7)
+    video.greedy_episode(types.SimpleNamespace(cfg=cfg, agent=None, device="cpu"), 7, 64)
+    training, tool, recorded = built
+    assert training == tool == recorded == ("dcs_cheetah_run", 7, envs.env_kwargs(cfg))
+    assert training[2]["distraction"] == Distraction(("background", "color"), "hard", True, "/data/480p")
+    assert training[2]["size"] == (48, 48) and training[2]["action_repeat"] == 4 and training[2]["fast_render"]
+    train.open_envs(cfg, 7, 2, evaluation=True)
+    assert built[-1][2] == {**training[2], "distraction": dataclasses.replace(training[2]["distraction"],
+                                                                            evaluation=(7, 2, cfg.eval_episodes))}
