@@ -6,14 +6,11 @@ Run from the repository root with ``python -m pytest tests``.
 import os
 import sys
 
-import pytest
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
-
-import fast  # noqa: E402  (the repository's, importable once ROOT is on the path)
 
 # The default run spreads the tests over one pytest-xdist worker per core (pytest.ini's ``-n auto``):
 # each worker, and each train.py it starts, gets the cores divided among the workers (at most two:
@@ -23,15 +20,6 @@ WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 THREADS = max(1, min(2, (os.cpu_count() or 1) // WORKERS))
 os.environ["OMP_NUM_THREADS"] = str(THREADS)  # inherited by the subprocesses the tests start
 torch.set_num_threads(THREADS)
-
-
-@pytest.fixture(autouse=True)
-def plain_forms_at_the_start():
-    """Every test starts with fast/'s forms off, as a fresh process has them: train.main and
-    tools/bench.py switch them on for the whole process, and a later test in the same worker
-    (whichever xdist sends it) must not inherit that. A test that wants them enables them."""
-    fast.disable()
-    yield
 
 
 def pytest_collection_modifyitems(config, items):

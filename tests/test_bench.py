@@ -6,15 +6,15 @@ import json
 import pytest
 import torch
 
-import fast
-from infra.vector_env import VectorEnv
+from suites.vector_env import VectorEnv
+from test_fast_scope import changed, class_attributes
 from tools import bench
 
 
 @pytest.mark.slow  # eight timed updates incl. bf16 (slow on CPUs without bf16 units) and the matmul peak
 def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    threads = torch.get_num_threads()
+    threads, classes = torch.get_num_threads(), class_attributes()
     result = bench.main(["--size", "debug", "--reps", "1", "--warmup", "1", "--batch-size", "4",
                          "--batch-length", "8", "--env-tasks", "synthetic_dot", "--env-counts", "1",
                          "--env-steps", "20", "--threads", "1", "--json", str(out)])
@@ -37,7 +37,7 @@ def test_bench_smoke_prints_and_writes_every_field(tmp_path, capsys):
     for key in ("fp32, fast", "fp32, plain", "bf16, fast", "bf16, plain"):
         assert f"faster than the decoder baseline ({key})" in printed
     assert "speedup_fast_over_plain/dreamer/fp32" in result
-    assert not fast.is_enabled()  # the bench leaves the switch as it found it
+    assert changed(classes, class_attributes()) == []  # the fast forms were the bench's agents' alone
     assert result["matmul_peak_gflops"]["fp32"] > 0
     assert result["collection"]["synthetic_dot/envs1_frames_per_s"] > 0
     assert result["collection"]["synthetic_dot/envs1_vs_bare"] > 0
@@ -67,7 +67,7 @@ def test_bench_bad_input_is_one_error_line_before_any_work(argv, message, capsys
 
 def test_bench_thread_counts_profile_and_fast_skip_name_the_rows_and_table_the_ops(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(bench, "matmul_peak", lambda *args, **kwargs: 1.0)  # the smoke test above measures it
-    threads, fast_before = torch.get_num_threads(), (fast.is_enabled(), fast._skipped)
+    threads, classes = torch.get_num_threads(), class_attributes()
     result = bench.main(["--size", "debug", "--reps", "1", "--warmup", "0", "--batch-size", "4", "--batch-length", "8",
                          "--precisions", "fp32", "--rep-losses", "r2", "--forms", "fast", "--thread-counts", "1",
                          "--profile", "4", "--fast-skip", "RSSM.core,Linear.forward", "--no-env",
@@ -75,7 +75,7 @@ def test_bench_thread_counts_profile_and_fast_skip_name_the_rows_and_table_the_o
     torch.set_num_threads(threads)
     assert list(result["updates"]) == ["r2/fp32/fast@1t", "r2/fp32/partial@1t"]
     assert result["speedup_fast_over_partial/r2/fp32@1t/cpu_median_s"] > 0
-    assert (fast.is_enabled(), fast._skipped) == fast_before  # the process's fast forms as before
+    assert changed(classes, class_attributes()) == []  # the process's classes as before
     profile = result["updates"]["r2/fp32/fast@1t"]["profile"]
     assert len(profile["by_op"]) == 4 and len(profile["by_op_shape"]) == 4
     seconds = [row[2] for row in profile["by_op"]]
@@ -98,11 +98,11 @@ def test_bench_collection_times_acting_for_each_env_count(tmp_path, monkeypatch)
 
 
 def test_bench_run_splits_a_whole_run(tmp_path, capsys):
-    threads, fast_before = torch.get_num_threads(), fast.is_enabled()
+    threads, classes = torch.get_num_threads(), class_attributes()
     logdir = tmp_path / "run"
     result = bench.main(["--run", f"--recipe smoke --task synthetic_dot --steps 100 --eval-every 100 --threads 1 "
                                   f"--logdir {logdir}", "--json", str(tmp_path / "bench.json")])
-    assert torch.get_num_threads() == threads and fast.is_enabled() == fast_before  # the process as it was
+    assert torch.get_num_threads() == threads and changed(classes, class_attributes()) == []  # the process as it was
     run = result["run"]
     assert run["frames"] == 100 and run["threads"] == 1 and (logdir / "config.json").exists() and run["error"] is None
     assert run["update"]["calls"] > 0 and run["act"]["calls"] > 0 and run["env_step"]["calls"] > 0
@@ -140,3 +140,15 @@ def test_bench_shift_pad_reaches_dreamerpro(pad):
     cfg = train.Config(**train.SIZES["debug"], shift_pad=pad)
     agent = bench.make_agent(cfg, "dreamerpro", False, torch.device("cpu"))
     assert agent.world_model.dreamerpro.shift == pad
+
+
+def test_bench_agents_carry_their_own_forms():
+    """Each row's agent has its form: fast, plain, or partial (fast but the --fast-skip names)."""
+    import fast
+    import train
+    cfg = train.Config(**train.SIZES["debug"])
+    forms = {name: fast.applied(bench.make_agent(cfg, "r2", False, torch.device("cpu"), **kwargs))
+             for name, kwargs in {"fast": {}, "plain": {"fast_forms": False},
+                                  "partial": {"skip": ("RSSM.core", "Linear.forward")}}.items()}
+    assert forms["plain"] == [] and "RSSM.core" in forms["fast"] and "Linear.forward" in forms["fast"]
+    assert forms["partial"] == [name for name in forms["fast"] if name not in ("RSSM.core", "Linear.forward")]

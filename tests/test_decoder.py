@@ -67,7 +67,7 @@ def test_conv_decoder_matches_hand_written_upsample_conv_stages(fast_forms):
         if index < 3:
             x = F.silu(rms_norm(x.permute(0, 2, 3, 1), decoder.norms[index].weight)).permute(0, 3, 1, 2)
     reference = torch.sigmoid(x.permute(0, 2, 3, 1))
-    with fast.enabled(fast_forms):
+    with fast.applied_to(decoder, fast_forms):
         out = decoder(stoch, deter)
     assert out.shape == (3, 32, 32, 3)
     torch.testing.assert_close(out, reference, rtol=0, atol=1e-12)

@@ -1,8 +1,8 @@
-"""Tests of fast/: the switch, and each fast form against the plain form it replaces (values and
+"""Tests of fast/: each fast form against the plain form it replaces (values and
 gradients in float64, closeness under bf16 autocast where the fast form rounds its own way):
 RMSNorm, the LaProp step, the decoder's sub-pixel convolution, the NN-layout linear layer, the
 no-gradient block-GRU step, the two-hot mean and DreamerPro's unshifted views. The weight tape (the fast ``RSSM.observe``)
-has its own file, test_fast_weight_tape.py."""
+has its own file, test_fast_weight_tape.py; where the forms act (one agent, nothing else), test_fast_scope.py."""
 
 import io
 
@@ -17,55 +17,13 @@ import networks
 import optim
 import rssm
 from baselines.decoder import ConvDecoder
-from baselines.dreamerpro import DreamerProHead
 from fast import linear as fast_linear, twohot as fast_twohot
 from fast.upsample_conv import interleave_phases, subpixel_conv, upsample_taps
 
 
-# ------------------------------------------------------------------------------- switch
-def test_enable_puts_every_fast_form_in_place_and_disable_puts_the_plain_ones_back():
-    owners = {name: (owner, attribute) for name, (owner, attribute) in zip(
-        ("rmsnorm", "observe", "laprop", "decoder", "linear", "core", "twohot_mean", "views", "targets"),
-        [(networks.RMSNorm, "forward"), (rssm.RSSM, "observe"), (optim.LaProp, "step"), (ConvDecoder, "upsample_conv"),
-         (nn.Linear, "forward"), (rssm.RSSM, "core"), (distributions.TwoHot, "mean"),
-         (DreamerProHead, "embed_views"), (DreamerProHead, "target_projections")])}
-    assert [(owner, name) for owner, name, _ in fast.REPLACEMENTS] == list(owners.values())
-    with fast.enabled(False):
-        plain = {key: vars(owner)[attr] for key, (owner, attr) in owners.items()}
-        assert not fast.is_enabled()
-        fast.enable()
-        assert fast.is_enabled()
-        for (owner, attr, fast_form), key in zip(fast.REPLACEMENTS, owners):
-            assert vars(owner)[attr] is fast_form and fast_form is not plain[key]
-        fast.disable()
-        assert {key: vars(owner)[attr] for key, (owner, attr) in owners.items()} == plain
-
-
-def test_skip_leaves_the_named_forms_plain_and_the_block_restores_them():
-    assert fast.names() == [f"{owner.__name__}.{name}" for owner, name, _ in fast.REPLACEMENTS]
-    assert len(set(fast.names())) == len(fast.names())
-    with fast.enabled(True):
-        with fast.enabled(True, skip=("Linear.forward", "RSSM.core")):
-            assert fast.is_enabled()
-            assert vars(nn.Linear)["forward"] is fast_linear._plain and vars(rssm.RSSM)["core"] is not fast.gru.core
-            assert vars(distributions.TwoHot)["mean"] is fast_twohot.mean  # the others stay fast
-        assert vars(nn.Linear)["forward"] is fast_linear.forward and vars(rssm.RSSM)["core"] is fast.gru.core
-    with pytest.raises(ValueError, match="Linear.forwrd"):
-        fast.enable(True, skip=("Linear.forwrd",))
-
-
-def test_enabled_block_restores_the_previous_setting_even_on_error():
-    with fast.enabled(True):
-        with pytest.raises(RuntimeError, match="boom"):
-            with fast.enabled(False):
-                assert not fast.is_enabled()
-                raise RuntimeError("boom")
-        assert fast.is_enabled()
-
-
 # ------------------------------------------------------------------------------ RMSNorm
 def _rmsnorm_run(norm, x, cotangent, fast_form):
-    with fast.enabled(fast_form):
+    with fast.applied_to(norm, fast_form):
         x = x.detach().requires_grad_(True)
         norm.weight.grad = None
         out = norm(x)
@@ -121,7 +79,7 @@ def _laprop_params(dtype=torch.float32):
 def _laprop_steps(opt, params, steps, fast_form):
     """LaProp steps with varying lr; the bias has no gradient at step 2, so from then on two
     tensors are at different step counts (two cohorts in the fast form)."""
-    with fast.enabled(fast_form):
+    with fast.applied_to(opt, fast_form):
         for step in steps:
             gen = torch.Generator().manual_seed(100 + step)
             for index, p in enumerate(params):
@@ -174,9 +132,10 @@ def test_fast_laprop_step_keeps_the_optimizer_step_hooks():
     opt.register_step_pre_hook(lambda *args: calls.append("pre"))
     opt.register_step_post_hook(lambda *args: calls.append("post"))
     param.grad = torch.ones(3)
-    with fast.enabled(True):
+    with fast.applied_to(opt, True):
+        assert type(opt).step is fast.laprop.step
         opt.step()
-    with fast.enabled(False):
+    with fast.applied_to(opt, False):
         opt.step()
     assert calls == ["pre", "post"] * 2
     torch.testing.assert_close(param.detach(), torch.full((3,), 0.8))  # two steps of −η·sign(g), η = 0.1
@@ -212,7 +171,7 @@ def test_upsample_conv_equals_nearest_upsample_then_conv5(size):
 
 def _decoder_run(decoder, stoch, deter, cotangent, fast_form, autocast=False):
     decoder.zero_grad(set_to_none=True)
-    with fast.enabled(fast_form), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+    with fast.applied_to(decoder, fast_form), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
         image = decoder(stoch, deter)
     (image.float() * cotangent).sum().backward()
     return image, [p.grad.clone() for p in decoder.parameters()]
@@ -252,9 +211,9 @@ def test_fast_upsample_conv_falls_back_to_plain_for_other_kernels():
     torch.manual_seed(4)
     decoder = ConvDecoder(stoch_size=12, deter=32, blocks=4, units=8, depth=4, kernel=3, image_size=32).double()
     stoch, deter = torch.randn(2, 12, dtype=torch.float64), torch.randn(2, 32, dtype=torch.float64)
-    with fast.enabled(False):
-        plain = decoder(stoch, deter)
-    with fast.enabled(True):
+    plain = decoder(stoch, deter)
+    with fast.applied_to(decoder):
+        assert "ConvDecoder.upsample_conv" in fast.applied(decoder)
         torch.testing.assert_close(decoder(stoch, deter), plain, rtol=0, atol=1e-12)
 
 
@@ -272,8 +231,8 @@ def test_fast_linear_equals_f_linear_values_and_gradients_float64(shape, bias, s
     cotangent = torch.randn(*shape[:-1], 9, dtype=torch.float64)
     runs = []
     for flag in (False, True):
-        with fast.enabled(flag):
-            assert (vars(nn.Linear)["forward"] is fast_linear.forward) == flag
+        with fast.applied_to(layer, flag):
+            assert (type(layer).forward is fast_linear.forward) == flag
             out = layer(x)
             params = [x, *layer.parameters()]
             runs.append((out, torch.autograd.grad((out * cotangent).sum(), params)))
@@ -288,7 +247,7 @@ def test_fast_linear_transposed_weight_follows_in_place_changes_and_new_weights(
     """The cached Wᵀ is remade after an optimiser-style in-place step and for a new weight tensor."""
     torch.manual_seed(6)
     layer, x = nn.Linear(4, 3), torch.randn(2, 4)
-    with fast.enabled(True):
+    with fast.applied_to(layer):
         first = layer(x)
         with torch.no_grad():
             layer.weight.add_(1.0)  # in place: the version moves on
@@ -296,21 +255,23 @@ def test_fast_linear_transposed_weight_follows_in_place_changes_and_new_weights(
         assert not torch.allclose(layer(x), first)
         layer.weight = nn.Parameter(torch.randn(3, 4))  # a new tensor
         torch.testing.assert_close(layer(x), F.linear(x, layer.weight, layer.bias))
-    assert set(layer.state_dict()) == {"weight", "bias"}  # the copy is not saved with the weights
-    buffer = io.BytesIO()
-    torch.save(layer, buffer)  # and the layer still pickles whole
-    buffer.seek(0)
-    torch.testing.assert_close(torch.load(buffer, weights_only=False)(x), F.linear(x, layer.weight, layer.bias))
+        assert set(layer.state_dict()) == {"weight", "bias"}  # the copy is not saved with the weights
+        buffer = io.BytesIO()
+        torch.save(layer, buffer)  # and the layer still pickles whole, in its fast form
+        buffer.seek(0)
+        loaded = torch.load(buffer, weights_only=False)
+    assert type(loaded).forward is fast_linear.forward and type(layer) is nn.Linear
+    torch.testing.assert_close(loaded(x), F.linear(x, layer.weight, layer.bias))
 
 
 def test_fast_linear_takes_the_plain_path_under_autocast():
     torch.manual_seed(7)
     layer, x = nn.Linear(8, 4), torch.randn(3, 8)
-    with fast.enabled(True), torch.autocast("cpu", dtype=torch.bfloat16):
+    with fast.applied_to(layer), torch.autocast("cpu", dtype=torch.bfloat16):
         assert not fast_linear.applies(x, layer.weight)
         out = layer(x)
     assert out.dtype == torch.bfloat16  # autocast's cast, which only F.linear does
-    with fast.enabled(False), torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=torch.bfloat16):
         assert torch.equal(layer(x), out)
 
 
@@ -329,29 +290,27 @@ def _rssm(dtype=torch.float64, seed=8):
 def test_fast_core_without_grad_equals_plain_float64():
     model, stoch, deter, action = _rssm()
     with torch.no_grad():
-        with fast.enabled(False):
-            plain = model.core(stoch, deter, action)
-        with fast.enabled(True):
+        plain = model.core(stoch, deter, action)
+        with fast.applied_to(model):
             fast_out = model.core(stoch, deter, action)
             again = model.core(stoch, deter, action)  # the cached input weight, reused
     torch.testing.assert_close(fast_out, plain, rtol=1e-13, atol=1e-13)
     assert torch.equal(again, fast_out) and fast_out.is_contiguous()
     with torch.no_grad():  # an optimiser step changes the weight in place: the cache follows
         model.gru_in.weight.mul_(1.5)
-        with fast.enabled(False):
-            plain = model.core(stoch, deter, action)
-        with fast.enabled(True):
+        plain = model.core(stoch, deter, action)
+        with fast.applied_to(model):
             torch.testing.assert_close(model.core(stoch, deter, action), plain, rtol=1e-13, atol=1e-13)
 
 
 def test_fast_core_with_grad_is_the_plain_core():
     """With gradient the fast form hands over to the plain one: the same values and gradients (up
-    to the NN-layout linear layers' rounding, which the switch also puts in place)."""
+    to the NN-layout linear layers' rounding, which ``applied_to`` also puts in place)."""
     model, stoch, deter, action = _rssm()
     deter.requires_grad_(True)
     results = []
     for flag in (False, True):
-        with fast.enabled(flag):
+        with fast.applied_to(model, flag):
             out = model.core(stoch, deter, action)
             results.append((out, torch.autograd.grad(out.square().sum(), [deter, *model.parameters()], allow_unused=True)))
     torch.testing.assert_close(results[1][0], results[0][0], rtol=1e-13, atol=1e-13)
@@ -369,9 +328,8 @@ def test_fast_twohot_mean_equals_plain_float64():
     logits[0] = 0.0  # uniform: the mean is exactly 0 by symmetry; pairs must cancel first
     dist = distributions.TwoHot(logits, bins)
     dist.logits = logits  # TwoHot casts to float32; keep float64 for the comparison
-    with fast.enabled(False):
-        plain = dist.mean()
-    with fast.enabled(True):
+    plain = dist.mean()
+    with fast.applied_to(dist):
         fast_mean = dist.mean()
     torch.testing.assert_close(fast_mean, plain, rtol=1e-12, atol=1e-9)
     assert fast_mean[0].abs().max() < 1e-3 and plain.abs().max() > 1.0
@@ -383,8 +341,8 @@ def test_fast_twohot_mean_float32_and_its_gradient():
     logits = (torch.randn(4, 255) * 3).requires_grad_(True)
     runs = []
     for flag in (False, True):
-        with fast.enabled(flag):
-            mean = distributions.TwoHot(logits, bins).mean()
+        with fast.applied_to(distributions.TwoHot(logits, bins), flag) as dist:
+            mean = dist.mean()
             runs.append((mean, torch.autograd.grad(mean.sum(), logits)[0]))
     torch.testing.assert_close(runs[1][0], runs[0][0], rtol=1e-5, atol=1e-3)
     torch.testing.assert_close(runs[1][1], runs[0][1], rtol=1e-5, atol=1e-3)
@@ -394,10 +352,8 @@ def test_fast_twohot_mean_takes_the_plain_form_for_bins_that_are_not_symmetric()
     bins = torch.linspace(-1.0, 3.0, 9)
     assert not fast_twohot.symmetric(bins) and fast_twohot.symmetric(distributions.symexp_bins(255))
     logits = torch.randn(3, 9)
-    with fast.enabled(False):
-        plain = distributions.TwoHot(logits, bins).mean()
-    with fast.enabled(True):
-        assert torch.equal(distributions.TwoHot(logits, bins).mean(), plain)
+    plain = distributions.TwoHot(logits, bins).mean()
+    assert torch.equal(fast.apply(distributions.TwoHot(logits, bins)).mean(), plain)
 
 
 # ------------------------------------------------------------ DreamerPro's unshifted views
@@ -409,7 +365,9 @@ def test_fast_dreamerpro_encodes_unshifted_views_once(shift):
     are the plain forms. (The whole update: test_fast_update.py.)"""
     from test_agent import DEBUG, OBS, A, B, T, random_replay
     from agent import Agent
-    agent = Agent(OBS, A, model={**DEBUG, "rep_loss": "dreamerpro", "dreamerpro": {"shift": shift}}).double()
+    from baselines import representation_term
+    term = representation_term({"rep_loss": "dreamerpro", "shift_pad": shift})
+    agent = Agent(OBS, A, model={**DEBUG, "representation": term}).double()
     wm = agent.world_model
     sample = random_replay(agent).sample(B, T)
     batch, *context = agent.split_sample({k: v.double() if v.is_floating_point() else v for k, v in sample.items()})
@@ -418,7 +376,7 @@ def test_fast_dreamerpro_encodes_unshifted_views_once(shift):
         calls = {"online": [], "ema": []}
         hooks = [wm.encoder.register_forward_hook(lambda m, i, o: calls["online"].append(o.shape[0])),
                  wm.dreamerpro.ema_encoder.register_forward_hook(lambda m, i, o: calls["ema"].append(o.shape[0]))]
-        with fast.enabled(flag):
+        with fast.applied_to(wm, flag):
             torch.manual_seed(1)
             losses, _, _ = wm.loss(batch, *context)
             after = torch.rand(())  # the random stream after the losses

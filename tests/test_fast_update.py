@@ -1,5 +1,5 @@
 """One whole update in float64 gives the same losses, gradients and new weights with the fast forms
-(``fast.enable()``, training's default) and with the plain forms the code defines (``--no-fast``)."""
+(``fast.apply(agent)``, training's default) and with the plain forms the code defines (``--no-fast``)."""
 
 import pytest
 import torch
@@ -7,18 +7,20 @@ import torch
 import agent as agent_module
 import fast
 from agent import Agent
+from baselines import representation_term
 from test_agent import DEBUG, OBS, A, B, T, random_replay
 
 
 @pytest.mark.parametrize("rep_loss, extra", [("r2", {}), ("dreamer", {}),
-                                              ("dreamerpro", {"dreamerpro": {"shift": 0, "freeze_prototypes": 0}}),
-                                              ("dreamerpro", {"dreamerpro": {"shift": 3, "freeze_prototypes": 0}})],
+                                              ("dreamerpro", {"shift_pad": 0, "pro_freeze": 0}),
+                                              ("dreamerpro", {"shift_pad": 3, "pro_freeze": 0})],
                          ids=["r2", "dreamer", "dreamerpro-noaug", "dreamerpro"])
 def test_fast_and_plain_updates_agree_in_float64(rep_loss, extra, monkeypatch):
     """(DreamerPro without augmentation, shift 0: its views' embeddings and targets are the clean
     pass's, fast/dreamerpro.py; the prototypes unfrozen so that their gradient is compared too.)"""
     torch.manual_seed(0)
-    agents = [Agent(OBS, A, model={**DEBUG, "rep_loss": rep_loss, **extra}).double() for _ in range(2)]
+    term = representation_term({"rep_loss": rep_loss, **extra})
+    agents = [Agent(OBS, A, model={**DEBUG, "representation": term}).double() for _ in range(2)]
     agents[1].load_state_dict(agents[0].state_dict())
     sample = random_replay(agents[0]).sample(B, T)
     sample = {k: v.double() if v.is_floating_point() else v for k, v in sample.items()}
@@ -32,7 +34,7 @@ def test_fast_and_plain_updates_agree_in_float64(rep_loss, extra, monkeypatch):
     monkeypatch.setattr(agent_module, "clip_grad_agc_", recording_clip)
     results = []
     for agent, flag in zip(agents, (True, False)):
-        with fast.enabled(flag):
+        with fast.applied_to(agent, flag):
             torch.manual_seed(1)  # the same Gumbel and action noise
             results.append(agent.update(sample))
     (fast_metrics, fast_stoch, fast_deter), (plain_metrics, plain_stoch, plain_deter) = results

@@ -132,7 +132,7 @@ def test_observe_batched_weight_gradients_equal_per_step_autograd():
         for p in params:
             p.grad = None
         torch.manual_seed(3)  # the same Gumbel noise in both runs
-        with fast.enabled(fast_forms):
+        with fast.applied_to(rssm, fast_forms):
             out = rssm.observe(stoch0, deter0, prev_action, embed, is_first)
         sum((coef[name] * out[name]).sum() for name in coef).backward()
         return out, [p.grad.clone() for p in params]
@@ -171,7 +171,7 @@ def test_observe_leaves_the_layers_alone_when_the_step_is_replaced():
     rssm.gru_out.register_forward_pre_hook(lambda module, args: seen.append(is_taped(module)))
     stoch, deter = rssm.initial(2)
     args = (stoch, deter, torch.randn(2, 3, 3), torch.randn(2, 3, 10), torch.zeros(2, 3, dtype=torch.bool))
-    with fast.enabled(True):
+    with fast.applied_to(rssm):
         rssm.observe(*args)
         rssm.core = RSSM.core.__get__(rssm)  # what Agent.compile_steps does, minus the compiling
         rssm.observe(*args)

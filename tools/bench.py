@@ -3,7 +3,7 @@ r"""Speed benchmark: the paper's wall-clock claim (R2-Dreamer 1.59× faster than
 Times the full update step — forward, backward, AGC, LaProp step and the latent write-back —
 on fake data of the real shapes (64×64×3 images, walker's 6-d actions, B = 16, T = 64, the
 default 12M model) for R2-Dreamer and for the DreamerV3 decoder baseline, in fp32 and with
-bf16 autocast, each with the fast forms in place (``fast.enable()``, training's default) and in
+bf16 autocast, each with the fast forms in place (``fast.apply(agent)``, training's default) and in
 the plain forms (the definitions; the decoder as the paper's DreamerV3 computes it, upsample
 then conv5). The agents and forms alternate within each round so that machine drift hits all
 alike. It also counts the FLOPs of one update (torch.utils.flop_counter), measures the
@@ -73,12 +73,14 @@ def fake_replay(agent: Agent, cfg: train.Config, batch_length: int, device) -> R
     return replay
 
 
-def make_agent(cfg: train.Config, rep_loss: str, amp: bool, device, compile_steps: bool = False) -> Agent:
-    model = {name: getattr(cfg, name) for name in train.MODEL_FIELDS} | {"rep_loss": rep_loss}
-    if rep_loss == "dreamerpro":
-        model["dreamerpro"] = {"shift": cfg.shift_pad}
+def make_agent(cfg: train.Config, rep_loss: str, amp: bool, device, compile_steps: bool = False,
+               fast_forms: bool = True, skip=()) -> Agent:
+    """The ``--size`` agent of ``rep_loss`` with the fast forms (but ``skip``), or plain."""
+    import baselines
+    model = {name: getattr(cfg, name) for name in train.MODEL_FIELDS}
+    model["representation"] = baselines.representation_term({"rep_loss": rep_loss, "shift_pad": cfg.shift_pad})
     obs_space = {"image": ((cfg.image_size, cfg.image_size, 3), np.uint8)}
-    agent = Agent(obs_space, ACTION_DIM, model=model, amp=amp).to(device)
+    agent = fast.apply(Agent(obs_space, ACTION_DIM, model=model, amp=amp).to(device), fast_forms, skip)
     if compile_steps:
         from infra.compile import compile_agent  # as train.py does for --compile
         compile_agent(agent)
@@ -184,7 +186,8 @@ def bench_updates(cfg, args, device) -> dict:
     thread_counts = args.thread_counts or [0]  # 0: leave the thread count as it is
     for amp in args.precisions:
         runs = [(rep, form) for rep in args.rep_losses for form in args.forms]
-        agents = {run: make_agent(cfg, run[0], amp == "bf16", device, args.compile) for run in runs}
+        agents = {(rep, form): make_agent(cfg, rep, amp == "bf16", device, args.compile, form != "plain",
+                                          args.fast_skip if form == "partial" else ()) for rep, form in runs}
         for (rep, form), agent in agents.items():
             if form == "compiled":  # the fast forms under infra.compile.compile_agent, beside the eager rows
                 from infra.compile import compile_agent
@@ -199,9 +202,8 @@ def bench_updates(cfg, args, device) -> dict:
                     torch.set_num_threads(threads)
                 if device.type == "cuda":
                     torch.cuda.reset_peak_memory_stats(device)
-                with fast.enabled(form != "plain", args.fast_skip if form == "partial" else ()):
-                    seconds, cpu_seconds = timed_update(agents[rep, form], replays[rep, form], args.batch_size,
-                                                        args.batch_length)
+                seconds, cpu_seconds = timed_update(agents[rep, form], replays[rep, form], args.batch_size,
+                                                    args.batch_length)
                 if device.type == "cuda":
                     peaks[rep, form, threads] = max(peaks[rep, form, threads], torch.cuda.max_memory_allocated(device))
                 if round_index >= args.warmup:
@@ -215,11 +217,10 @@ def bench_updates(cfg, args, device) -> dict:
             if form == "compiled":  # the same arithmetic as the eager fast forms; not counted through the graphs
                 flops, profile = None, None
             else:
-                with fast.enabled(form != "plain", args.fast_skip if form == "partial" else ()):
-                    flops = flops_of[rep, form] = flops_of.get((rep, form)) or count_flops(
-                        agent, replays[rep, form], args.batch_size, args.batch_length)
-                    profile = profile_update(agent, replays[rep, form], args.batch_size, args.batch_length,
-                                             args.profile) if args.profile and threads == thread_counts[0] else None
+                flops = flops_of[rep, form] = flops_of.get((rep, form)) or count_flops(
+                    agent, replays[rep, form], args.batch_size, args.batch_length)
+                profile = profile_update(agent, replays[rep, form], args.batch_size, args.batch_length,
+                                         args.profile) if args.profile and threads == thread_counts[0] else None
             if flops is None:
                 flops = flops_of.get((rep, "fast")) or count_flops(agents[rep, form], replays[rep, form], args.batch_size,
                                                                    args.batch_length)
@@ -269,7 +270,7 @@ def bench_collection(args, cfg=None) -> dict:
     rng = np.random.default_rng(0)
     agent, acts = None, {num: [] for num in args.env_counts}
     if cfg is not None:  # the agent the updates time, as training acts with it (fp32, fast forms)
-        agent = make_agent(cfg, "r2", False, torch.device("cpu"))
+        agent = make_agent(cfg, "r2", False, torch.device("cpu"), fast_forms="fast" in args.forms)
         states = {num: agent.initial_state(num) for num in args.env_counts}
         observations = {num: {"image": torch.randint(0, 256, (num, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8),
                               "is_first": torch.zeros(num, dtype=torch.bool)} for num in args.env_counts}
@@ -299,11 +300,10 @@ def bench_collection(args, cfg=None) -> dict:
                     vec.step(random_actions(rng, num, vec.action_dim, vec.discrete))
                 rates[num].append(block * num / (time.perf_counter() - start))
                 if agent is not None:
-                    with fast.enabled("fast" in args.forms):
-                        start = time.perf_counter()
-                        for _ in range(block):
-                            _, states[num] = agent.act(observations[num], states[num])
-                        acts[num].append((time.perf_counter() - start) / block)
+                    start = time.perf_counter()
+                    for _ in range(block):
+                        _, states[num] = agent.act(observations[num], states[num])
+                    acts[num].append((time.perf_counter() - start) / block)
         single.close()
         for vec in vecs.values():
             vec.close()
@@ -334,7 +334,7 @@ def bench_overlap(args, cfg, device) -> dict:
     recipe = train.Config(**train.RECIPES["cpu"])
     num, task = args.env_counts[-1], args.env_tasks[0]
     steps_per_update = train.frames_per_update_of(recipe) / (num * recipe.action_repeat)
-    agent = make_agent(cfg, "r2", False, device)
+    agent = make_agent(cfg, "r2", False, device, fast_forms="fast" in args.forms)
     replay = fake_replay(agent, cfg, args.batch_length, device)
     vec = envs.VectorEnv(task, 0, num, obs="pixels", action_repeat=recipe.action_repeat,
                          fast_render=args.fast_render)
@@ -342,24 +342,23 @@ def bench_overlap(args, cfg, device) -> dict:
     times = {"after": [], "beside": []}
     try:
         vec.reset()
-        with fast.enabled("fast" in args.forms):
-            timed_update(agent, replay, args.batch_size, args.batch_length)  # warm-up
-            for round_ in range(args.overlap):
-                for form in ("after", "beside") if round_ % 2 == 0 else ("beside", "after"):
-                    start, owed = time.perf_counter(), 0.0
-                    for _ in range(max(1, round(args.env_block * steps_per_update))):
-                        actions = random_actions(rng, num, vec.action_dim, vec.discrete)
-                        if form == "beside":
-                            vec.step_async(actions)
-                        owed += 1 / steps_per_update
-                        while owed >= 1:
-                            timed_update(agent, replay, args.batch_size, args.batch_length)
-                            owed -= 1
-                        if form == "beside":
-                            vec.step_wait()
-                        else:
-                            vec.step(actions)
-                    times[form].append(time.perf_counter() - start)
+        timed_update(agent, replay, args.batch_size, args.batch_length)  # warm-up
+        for round_ in range(args.overlap):
+            for form in ("after", "beside") if round_ % 2 == 0 else ("beside", "after"):
+                start, owed = time.perf_counter(), 0.0
+                for _ in range(max(1, round(args.env_block * steps_per_update))):
+                    actions = random_actions(rng, num, vec.action_dim, vec.discrete)
+                    if form == "beside":
+                        vec.step_async(actions)
+                    owed += 1 / steps_per_update
+                    while owed >= 1:
+                        timed_update(agent, replay, args.batch_size, args.batch_length)
+                        owed -= 1
+                    if form == "beside":
+                        vec.step_wait()
+                    else:
+                        vec.step(actions)
+                times[form].append(time.perf_counter() - start)
     finally:
         vec.close()
     out = {"task": task, "envs": num, "steps_per_update": steps_per_update}
@@ -383,7 +382,7 @@ def bench_run(flags: str) -> dict:
     import shlex
     import tempfile
 
-    from infra.vector_env import VectorEnv
+    from suites.vector_env import VectorEnv
     cfg = train.parse_args(shlex.split(flags))
     if not cfg.logdir:
         cfg = dataclasses.replace(cfg, logdir=os.path.join(tempfile.mkdtemp(prefix="bench-run-"), "run"))
@@ -414,9 +413,8 @@ def bench_run(flags: str) -> dict:
     start, start_cpu = time.perf_counter(), time.process_time()
     error = None
     try:
-        with fast.enabled(fast.is_enabled(), fast._skipped):  # train.main sets the fast forms for the process
-            train.main(cfg)
-            run_threads = torch.get_num_threads()
+        train.main(cfg)  # its agent gets the fast forms of cfg.fast (train.build_agent)
+        run_threads = torch.get_num_threads()
     except Exception as exc:  # noqa: BLE001  the timings so far are still the run's; the error is reported
         error, run_threads = f"{type(exc).__name__}: {exc}", torch.get_num_threads()
     finally:
@@ -452,7 +450,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--rep-losses", default="r2,dreamer", type=lambda s: s.split(","),
                         help="comma-separated agents: r2, dreamer, infonce, dreamerpro (default r2,dreamer)")
     parser.add_argument("--forms", default="fast,plain", type=lambda s: s.split(","),
-                        help="fast: fast.enable() (training's default); plain: the definitions (--no-fast); "
+                        help="fast: fast.apply(agent) (training's default); plain: the definitions (--no-fast); "
                              "compiled: the fast forms with infra.compile.compile_agent, timed beside the eager "
                              "rows (--compile compiles every row; the warm-up compiles)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto)")

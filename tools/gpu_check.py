@@ -62,14 +62,12 @@ def compile_time(size: str, device: str, batch: tuple[int, int]) -> dict:
     import numpy as np
     import torch
 
-    import fast
     import train
     from infra.compile import compile_agent
     from replay import Replay, replay_spec
-    fast.enable()
     cfg = train.Config(**train.SIZES[size], size=size, amp=device.startswith("cuda"), compile=False)
     obs_space = {"image": ((64, 64, 3), np.uint8)}
-    agent = train.build_agent(cfg, obs_space, 6, torch.device(device))
+    agent = train.build_agent(cfg, obs_space, 6, torch.device(device))  # the fast forms of cfg.fast, in place
     compile_agent(agent)
     spec = replay_spec(obs_space, 6, cfg.stoch, cfg.classes, cfg.deter)
     replay = Replay(4 * (batch[1] + 1), 1, spec, device=device)
