@@ -12,6 +12,10 @@ One update, in the official order:
 
     L = 1.0 L_dyn + 0.1 L_rep + 0.05 L_R2 + 1.0 L_rew + 1.0 L_con + 1.0 L_π + 1.0 L_V + 0.3 L_repval
 
+with L_R2 = redundancy_reduction_loss(P f_t, sg(e_t)). A baseline (paper §4) plugs in at one seam:
+its ``world_model.RepresentationTerm`` replaces L_R2 (its losses and scales, and its hooks around
+the update), and a batch ``transform`` (the shift augmentation) acts on the training batch.
+
 Acting is the filtering step of the RSSM followed by a sample of π (training) or its mode
 (evaluation).
 
@@ -25,19 +29,17 @@ import contextlib
 import torch
 import torch.nn as nn
 
-from baselines.augment import random_shift
+from typing import Callable
+
 from behavior import ActorCritic
 from networks import count_parameters
 from optim import LaProp, clip_grad_agc_, warmup_lr
 from world_model import WorldModel
 
 # The scale of every loss term (paper §3); the names must equal those the losses return.
+# A baseline's term (paper §4) replaces "r2" with its own losses and scales.
 LOSS_SCALES = {"dyn": 1.0, "rep": 0.1, "r2": 0.05, "reward": 1.0, "cont": 1.0,
                "policy": 1.0, "value": 1.0, "repval": 0.3}
-# The baselines (paper §4) replace "r2" with their own terms: the decoder's reconstruction
-# (image and/or state), InfoNCE, or DreamerPro's three prototype losses, each at scale 1.0.
-BASELINE_SCALES = {"dreamer": {"image": 1.0, "state": 1.0}, "infonce": {"infonce": 1.0},
-                   "dreamerpro": {"swav": 1.0, "temp": 1.0, "norm": 1.0}}
 
 
 class Agent(nn.Module):
@@ -47,7 +49,8 @@ class Agent(nn.Module):
         obs_space: env observation space (image and/or state).
         action_dim: A; discrete: one-hot actions.
         model: keyword arguments of ``WorldModel`` (sizes deter, hidden, stoch, classes, blocks,
-            depth, units; unimix, free_nats, r2_lambda, bins, rep_loss).
+            depth, units; unimix, free_nats, r2_lambda, bins; ``representation``, a baseline's
+            term in place of L_R2).
         behavior: keyword arguments of ``ActorCritic`` (horizon, gamma, lam, entropy,
             slow_fraction, slow_every, return-normaliser decay and percentiles); its width
             ``units`` defaults to the world model's.
@@ -56,17 +59,16 @@ class Agent(nn.Module):
         amp: run the update under bf16 autocast (fp32 weights and optimiser; no loss scaler is
             needed because bf16 has fp32's exponent range — the official code uses fp16 with a
             GradScaler instead).
-        loss_scales: overrides of the scales (``LOSS_SCALES``, ``BASELINE_SCALES``).
-        augment: "shift" trains on randomly shifted images (±``shift_pad`` px, one shift per
-            sequence: the paper's augmentation ablation); "none" (the paper's R2-Dreamer) does not.
-        shift_pad: the largest shift of ``augment="shift"`` in pixels (3).
+        loss_scales: overrides of the scales (``LOSS_SCALES``, or the term's in place of "r2").
+        transform: None (R2-Dreamer: the batch as stored) or a function batch dict → batch dict
+            applied to every training batch (``split_sample``), e.g. the shift augmentation of
+            ``baselines.batch_transform``.
     """
 
     def __init__(self, obs_space: dict, action_dim: int, discrete: bool = False, model: dict | None = None,
                  behavior: dict | None = None, lr: float = 4e-5, betas=(0.9, 0.999), eps: float = 1e-20,
                  agc: float = 0.3, agc_pmin: float = 1e-3, warmup: int = 1000, amp: bool = False,
-                 loss_scales: dict | None = None, augment: str = "none",
-                 shift_pad: int = 3):
+                 loss_scales: dict | None = None, transform: Callable[[dict], dict] | None = None):
         super().__init__()
         model = dict(model or {})
         self.world_model = WorldModel(obs_space, action_dim, **model)
@@ -75,19 +77,13 @@ class Agent(nn.Module):
         self.action_dim, self.discrete = action_dim, discrete
         self.lr, self.agc, self.agc_pmin, self.warmup, self.amp = lr, agc, agc_pmin, warmup, amp
         scales = dict(LOSS_SCALES)
-        rep_loss = self.world_model.rep_loss
-        if rep_loss != "r2":
+        if self.world_model.term is not None:  # a baseline's losses in place of L_R2
             del scales["r2"]
-            extra = BASELINE_SCALES[rep_loss]
-            if rep_loss == "dreamer":  # a decoder for each observation it has: image and/or state
-                extra = {name: extra[name] for name in obs_space}
-            scales.update(extra)
+            scales.update(self.world_model.term.scales)
         unknown = set(loss_scales or {}) - set(scales)
         if unknown:
             raise ValueError(f"loss scales {sorted(unknown)} name no loss of this agent ({sorted(scales)})")
-        if augment not in ("none", "shift"):
-            raise ValueError(f"unknown augment {augment!r}: use 'none' or 'shift'")
-        self.augment, self.shift_pad = augment, shift_pad
+        self.transform = transform
         self.scales = {**scales, **(loss_scales or {})}
         self.trained = [p for p in self.parameters() if p.requires_grad]  # slow critic, EMA copies excluded
         self.optimizer = LaProp(self.trained, lr=warmup_lr(0, lr, warmup), betas=betas, eps=eps)
@@ -98,13 +94,7 @@ class Agent(nn.Module):
         """Trainable parameters per module (the slow critic is not trained, so not counted)."""
         wm, ac = self.world_model, self.behavior
         counts = {"encoder": wm.encoder, "rssm": wm.rssm}
-        if wm.rep_loss in ("r2", "infonce"):
-            counts["projector"] = wm.projector
-        elif wm.rep_loss == "dreamerpro":
-            counts["dreamerpro"] = wm.dreamerpro  # prototypes and projections (its EMA copies are not trained)
-        else:
-            counts.update({name: getattr(wm, name) for name in ("decoder", "state_decoder")
-                           if getattr(wm, name) is not None})
+        counts.update({"projector": wm.projector} if wm.term is None else wm.term.parameter_groups())
         counts.update({"reward": wm.reward, "cont": wm.cont, "actor": ac.actor, "critic": ac.critic})
         counts = {name: count_parameters(module) for name, module in counts.items()}
         counts["total"] = sum(counts.values())
@@ -128,12 +118,11 @@ class Agent(nn.Module):
         """
         device = next(self.parameters()).device
         batch, stoch0, deter0 = self.split_sample(sample)
-        dreamerpro = getattr(self.world_model, "dreamerpro", None)
+        term = self.world_model.term  # a baseline's representation term; None: L_R2
 
         slow_before = self.behavior.update_slow_critic(int(self.updates))  # before the losses (official order)
         norm_before = [stat.clone() for stat in self.behavior.ret_norm.buffers()]  # for a skipped update
-        if dreamerpro is not None:
-            ema_before = dreamerpro.update_ema_(self.world_model.encoder)  # the EMA targets move before the losses
+        term_before = term.before_losses(self.world_model) if term is not None else None  # DreamerPro: EMA step
         with self._autocast(device):
             wm_losses, wm_metrics, post = self.world_model.loss(batch, stoch0, deter0)
             # sg: imagination starts from the posteriors as constants (no gradient through them).
@@ -150,8 +139,8 @@ class Agent(nn.Module):
 
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
-        if dreamerpro is not None:
-            dreamerpro.zero_frozen_prototype_grad_()  # the prototypes stay put for the first updates
+        if term is not None:
+            term.after_backward()  # DreamerPro: the prototypes stay put for the first updates
         grad_norms = clip_grad_agc_(self.trained, self.agc, self.agc_pmin)  # (P,) norms before clipping
         finite = torch.isfinite(total) & torch.isfinite(grad_norms).all()
         if bool(finite):
@@ -163,8 +152,8 @@ class Agent(nn.Module):
             self.behavior.restore_slow_critic(slow_before)
             for stat, old in zip(self.behavior.ret_norm.buffers(), norm_before):  # the return scale's EMAs
                 stat.copy_(old)
-            if dreamerpro is not None:
-                dreamerpro.restore_ema_(ema_before)
+            if term is not None:
+                term.undo(term_before)
             self.skipped += 1
         self.optimizer.zero_grad(set_to_none=True)
 
@@ -182,19 +171,19 @@ class Agent(nn.Module):
 
     def split_sample(self, sample: dict):
         r"""A replay sample of T + 1 steps → the T training steps, with a_{t−1} beside o_t, and the
-        context latent (z_0, h_0) of position 0. With ``augment="shift"`` the images are shifted.
+        context latent (z_0, h_0) of position 0, with the agent's ``transform`` (if any) applied.
 
         Returns: batch dict of (B, T, ...), stoch0 (B, S, K), deter0 (B, D).
         """
         batch = {name: value[:, 1:] for name, value in sample.items() if name not in ("time_index", "env_index")}
         batch["prev_action"] = sample["action"][:, :-1]  # a_{t−1} goes with o_t
-        if self.augment == "shift" and "image" in batch:
-            batch["image"] = random_shift(batch["image"], self.shift_pad)
+        if self.transform is not None:  # a baseline's augmentation (the shift)
+            batch = self.transform(batch)
         dtype = next(self.parameters()).dtype  # the context latent in the weights' dtype (float32)
         return batch, sample["stoch"][:, 0].to(dtype), sample["deter"][:, 0].to(dtype)
 
     def latent_ranks(self, sample: dict) -> dict:
-        """Effective ranks of f_t (and of P f_t, agents with a projector) on a replay sample: the
+        """Effective ranks of f_t (and of P f_t, agents with a projector P) on a replay sample: the
         collapse monitor, as floats (``WorldModel.latent_ranks``)."""
         batch, stoch0, deter0 = self.split_sample(sample)
         with torch.no_grad(), self._autocast(next(self.parameters()).device):

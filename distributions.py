@@ -109,10 +109,10 @@ class TwoHot:
         r"""(...) expected value Σ_k p_k b_k in raw space, with the mirrored bins paired first.
 
         The bins are symmetric (b_{m−j} = −b_{m+j} around the centre bin m), so the sum is taken
-        as p_m b_m + Σ_j (p_{m−j} b_{m−j} + p_{m+j} b_{m+j}): each pair cancels to its small
-        difference before anything is added to it, so broad (near-uniform) distributions keep
-        their small mean instead of losing it between two large half-sums (as the official code
-        and DreamerV3 do).
+        as p_m b_m + Σ_j (p_{m−j} b_{m−j} + p_{m+j} b_{m+j}), pairing the mirrored bins as the
+        official code does (docs/deviations.md): each pair cancels to its small difference before
+        anything is added to it, so broad (near-uniform) distributions keep their small mean,
+        which summing each half first would lose between two large half-sums.
         """
         probs = self.logits.softmax(-1)
         mid = (self.bins.shape[0] - 1) // 2

@@ -1,18 +1,17 @@
 r"""The redundancy-reduction (Barlow Twins) loss of R2-Dreamer (paper §2).
 
-R2-Dreamer replaces DreamerV3's image decoder with this loss between the projected latent
-state y_t = P f_t and the encoder embedding e_t of the same time step. The two "views" are
-internal to the model, so no data augmentation is needed. This file depends on torch alone so
-that it can be copied into any project.
+R2-Dreamer replaces DreamerV3's image decoder with this loss between the projection P f_t of
+the latent state (the projector P applied to the feature f_t) and the encoder embedding e_t of
+the same time step. The two "views" are internal to the model, so no data augmentation is
+needed. This file depends on torch alone so that it can be copied into any project.
 
-    ŷ = (y − mean_N y) / (std_N y + 1e-8),   ê = (e − mean_N e) / (std_N e + 1e-8)
-    C = ŷᵀ ê / N                                            (E × E cross-correlation)
+    x̂ = (x − mean_N x) / (std_N x + 1e-8)          each column standardised, for x = P f and x = e
+    C = (P f)^ᵀ ê / N                                (E × E cross-correlation; (P f)^ standardised P f)
     L_R2 = Σ_i (1 − C_ii)²  +  λ Σ_i Σ_{j≠i} C_ij²            λ = 5e-4
 
 std is the unbiased (N − 1) standard deviation over the N = B·T samples of the current batch.
-The embedding side is detached: only y (the projector, and through it the RSSM and encoder)
-receives gradient. In the agent the loss enters the total with scale 0.05. (y, not z: z is the
-RSSM's stochastic state everywhere in this project.)
+The embedding side is detached: only P f_t (the projector, and through it the RSSM and encoder)
+receives gradient. In the agent the loss enters the total with scale 0.05.
 
     loss, metrics = redundancy_reduction_loss(projector(feat), embed)   # (N, E) each
 """
@@ -28,28 +27,28 @@ def _standardize(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
 
 
 def cross_correlation(projection: torch.Tensor, embed: torch.Tensor) -> torch.Tensor:
-    r"""C = ŷᵀ ê / N, the cross-correlation of the standardized columns of y = P f and e.
+    r"""C = (P f)^ᵀ ê / N, the cross-correlation of the standardized columns of P f and e.
 
     Args:
-        projection: (N, E) projected latents y_t = P f_t.
+        projection: (N, E) projections P f_t.
         embed: (N, E) embeddings e_t (not detached here; see ``redundancy_reduction_loss``).
     Returns:
-        (E, E) float32 matrix; C_ij is the correlation of y's i-th and e's j-th dimension over N
+        (E, E) float32 matrix; C_ij is the correlation of P f's i-th and e's j-th dimension over N
         (times (N−1)/N, because the std is unbiased and the mean divides by N).
     """
     assert projection.ndim == 2 and projection.shape == embed.shape, \
         f"expected two (N, E) tensors, got {tuple(projection.shape)} and {tuple(embed.shape)}"
     assert projection.shape[0] >= 2, "the correlation needs at least 2 samples"
-    y = _standardize(projection.float())
-    e = _standardize(embed.float())
-    return y.T @ e / y.shape[0]
+    projection_hat = _standardize(projection.float())  # (P f)^, (N, E)
+    embed_hat = _standardize(embed.float())  # ê, (N, E)
+    return projection_hat.T @ embed_hat / projection_hat.shape[0]
 
 
 def redundancy_reduction_loss(projection: torch.Tensor, embed: torch.Tensor, lambd: float = 5e-4):
     r"""L_R2 = Σ_i (1 − C_ii)² + λ Σ_{i≠j} C_ij², with the embedding side detached (paper §2).
 
     Args:
-        projection: (N, E) projected latents y_t = P f_t (gradient flows into them).
+        projection: (N, E) projections P f_t (gradient flows into them).
         embed: (N, E) encoder embeddings e_t; detached here — sg(e) as in the paper: the encoder
             learns through the posterior, and a live target would let both sides collapse together.
         lambd: weight λ of the off-diagonal (redundancy) term.

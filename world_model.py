@@ -4,13 +4,17 @@ r"""The R2-Dreamer world model and its loss (paper §3).
     h_t, z_t, ẑ_t                        RSSM posterior and prior (rssm.py)
     r̂_t ~ p_r(r_t | f_t)                 two-hot reward head over 255 symexp bins
     ĉ_t ~ p_c(c_t | f_t)                 Bernoulli continue head, c_t = 1 − is_terminal_t
-    z^P_t = P f_t                        bias-free projector to the embedding space
+    P f_t                                bias-free projector P to the embedding space
 
     L_wm = 1.0·L_dyn + 0.1·L_rep + 0.05·L_R2 + 1.0·L_rew + 1.0·L_con      (scales in agent.py)
 
 There is no image decoder: L_R2 (r2_loss.py) between P f_t and sg(e_t) takes the place of
 DreamerV3's reconstruction term. Every term is a plain mean over all B·T steps, without
 masking at episode starts (paper §3).
+
+The baselines of paper §4 (baselines/) replace L_R2 and P with their own term: an object of the
+``RepresentationTerm`` protocol below, passed in as ``representation``. Without one, this file's
+L_R2 is the term.
 
 Shapes: B batch, T time, N = B·T, E embedding, F feature, S × K latents, A actions.
 """
@@ -21,16 +25,42 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from distributions import TwoHot, symexp_bins, symlog
-from baselines.decoder import ConvDecoder
-from baselines.dreamerpro import DreamerProHead
-from baselines.infonce import infonce_loss
+from typing import Callable, Protocol
+
+from distributions import TwoHot, symexp_bins
 from networks import ConvEncoder, MLP, MLPEncoder, Projector
 from r2_loss import effective_rank, redundancy_reduction_loss
 from rssm import RSSM, kl_loss
 
-# R2-Dreamer and the agents the paper compares it with (paper §4): they differ only in this term.
-REP_LOSSES = ("r2", "dreamer", "infonce", "dreamerpro")
+
+class RepresentationTerm(Protocol):
+    r"""A representation term in place of L_R2 (a baseline of paper §4): what the world model and
+    the agent need of it. It is built by the world model once the encoder and the RSSM exist,
+    ``representation(obs_space, encoder, rssm, units, depth)``.
+
+    name: its ``rep_loss`` name; its metrics are logged under it.
+    scales: {loss name: scale} of the losses it returns; they replace "r2" in ``Agent.scales``.
+    """
+
+    name: str
+    scales: dict
+
+    def parameter_groups(self) -> dict:
+        """{name: nn.Module}: its modules, held by the world model under these names (the
+        checkpoint keys ``world_model.<name>.…``) and counted by ``Agent.parameter_counts``."""
+
+    def __call__(self, world_model: "WorldModel", batch: dict, post: dict, feat: torch.Tensor,
+                 embed: torch.Tensor, context: tuple) -> tuple:
+        """(losses, metrics) of the batch: losses named as ``scales``, scalar tensors."""
+
+    def before_losses(self, world_model: "WorldModel"):
+        """Once per update, before its losses; returns what ``undo`` needs."""
+
+    def after_backward(self) -> None:
+        """After the backward pass, before gradient clipping and the optimiser step."""
+
+    def undo(self, saved) -> None:
+        """The update was skipped (a non-finite loss or gradient): undo ``before_losses``."""
 
 
 class Encoder(nn.Module):
@@ -61,7 +91,7 @@ class Encoder(nn.Module):
 
 
 class WorldModel(nn.Module):
-    r"""Encoder, RSSM, reward and continue heads and the R2 projector (paper §2–3).
+    r"""Encoder, RSSM, reward and continue heads and the R2 projector P (paper §2–3).
 
     Args:
         obs_space: {"image": ((H, W, 3), uint8)} and/or {"state": ((n,), float32)}.
@@ -69,34 +99,32 @@ class WorldModel(nn.Module):
         deter, hidden, stoch, classes, blocks: RSSM sizes (rssm.RSSM).
         depth: CNN depth (16 at 12M); units: U, width of the heads and the MLP encoder.
         unimix: latent uniform mixture; free_nats: KL free bits; r2_lambda: λ of L_R2.
-        rep_loss: "r2" or a baseline's ("dreamer", "infonce", "dreamerpro"); dreamerpro: keyword
-            arguments of ``baselines.dreamerpro.DreamerProHead`` (its own defaults otherwise).
+        representation: None for R2-Dreamer (L_R2 with the projector P); otherwise the builder of
+            a baseline's ``RepresentationTerm`` (``baselines.representation_term``), which then
+            replaces L_R2 and P.
     """
 
     def __init__(self, obs_space: dict, action_dim: int, deter: int = 2048, hidden: int = 256,
                  stoch: int = 32, classes: int = 16, blocks: int = 8, depth: int = 16,
                  units: int = 256, unimix: float = 0.01, free_nats: float = 1.0,
-                 r2_lambda: float = 5e-4, bins: int = 255, rep_loss: str = "r2", dreamerpro: dict | None = None):
+                 r2_lambda: float = 5e-4, bins: int = 255,
+                 representation: Callable[..., RepresentationTerm] | None = None):
         super().__init__()
-        if rep_loss not in REP_LOSSES:
-            raise ValueError(f"unknown rep_loss {rep_loss!r}: use one of {', '.join(REP_LOSSES)}")
-        if rep_loss == "dreamerpro" and "image" not in obs_space:
-            raise ValueError("rep_loss 'dreamerpro' augments images: it needs image observations (--obs pixels)")
-        self.free_nats, self.r2_lambda, self.rep_loss = free_nats, r2_lambda, rep_loss
+        self.free_nats, self.r2_lambda = free_nats, r2_lambda
         self.encoder = Encoder(obs_space, depth, units)
         embed = self.encoder.out_features
         self.rssm = RSSM(embed, action_dim, deter, hidden, stoch, classes, blocks, unimix)
         feat = self.rssm.feat_size
         self.reward = MLP(feat, units, 1, bins, outscale=0.0)  # starts predicting exactly 0
         self.cont = MLP(feat, units, 1, 1, outscale=1.0)
-        if rep_loss in ("r2", "infonce"):  # both compare P f_t with sg(e_t)
-            self.projector = Projector(feat, embed)
-        elif rep_loss == "dreamerpro":  # prototypes, projections and EMA targets
-            self.dreamerpro = DreamerProHead(self.encoder, embed, feat, **(dreamerpro or {}))
-        else:  # the DreamerV3 baseline: a decoder (and a symlog-MSE state head) instead of P
-            self.decoder = ConvDecoder(stoch * classes, deter, blocks, units, depth,
-                                       image_size=obs_space["image"][0][0]) if "image" in obs_space else None
-            self.state_decoder = MLP(feat, units, 3, obs_space["state"][0][0]) if "state" in obs_space else None
+        self.term = None  # R2-Dreamer: L_R2 below, with the projector P
+        if representation is None:
+            self.projector = Projector(feat, embed)  # P: f_t → P f_t, compared with sg(e_t)
+        else:  # a baseline's term and its modules in place of P (paper §4)
+            self.term = representation(obs_space, self.encoder, self.rssm, units, depth)
+            for name, module in self.term.parameter_groups().items():
+                self.add_module(name, module)
+        self.rep_loss = "r2" if self.term is None else self.term.name
         self.register_buffer("bins", symexp_bins(bins), persistent=False)
 
     def reward_dist(self, feat: torch.Tensor) -> TwoHot:
@@ -107,54 +135,14 @@ class WorldModel(nn.Module):
         """p_c(c = 1 | f), the soft continue probability: (..., F) → (...)."""
         return torch.sigmoid(self.cont(feat).squeeze(-1).float())
 
-    def representation_loss(self, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
-                            context: tuple):
-        r"""The term that keeps the latent informative: L_R2 (default) or a baseline's (paper §4).
-
-        r2:          L_R2 = redundancy_reduction_loss(P f_t, sg(e_t)) over all N = B·T samples
-        infonce:     L_InfoNCE = baselines.infonce.infonce_loss(P f_t, sg(e_t))
-        dreamerpro:  L_swav, L_temp, L_norm on two shifted views (baselines/dreamerpro.py)
-        dreamer:     L_image = Σ_pixels (x̂_t − o_t/255)²  and/or  L_state = Σ (x̂_t − symlog s_t)²,
-                     means over B·T (the DreamerV3 decoder)
-
-        Returns: losses dict (names as in ``Agent.scales``) and metrics dict.
-        """
-        flat_feat, flat_embed = feat.reshape(-1, feat.shape[-1]), embed.reshape(-1, embed.shape[-1])  # (N, F), (N, E)
-        if self.rep_loss == "r2":
-            r2, metrics = redundancy_reduction_loss(self.projector(flat_feat), flat_embed, self.r2_lambda)
-            return {"r2": r2}, {f"r2/{k}": v for k, v in metrics.items()}
-        if self.rep_loss == "infonce":
-            loss, metrics = infonce_loss(self.projector(flat_feat), flat_embed)
-            return {"infonce": loss}, {f"infonce/{k}": v for k, v in metrics.items()}
-        if self.rep_loss == "dreamerpro":
-            # A second pass on two shifted views of the batch (2B sequences), from the same context.
-            views = self.dreamerpro.augment({k: batch[k] for k in ("image", "state", "prev_action", "is_first")
-                                             if k in batch})
-            embed_aug = self.dreamerpro.embed_views(self.encoder, views, embed)  # (2B, T, E)
-            stoch0, deter0 = context
-            post_aug = self.rssm.observe(stoch0.repeat(2, 1, 1), deter0.repeat(2, 1), views["prev_action"],
-                                         embed_aug, views["is_first"])
-            feat_aug = self.rssm.feature(post_aug["stoch"], post_aug["deter"])  # (2B, T, F)
-            losses, metrics = self.dreamerpro.losses(views, embed_aug, feat_aug)
-            return losses, {f"dreamerpro/{k}": v for k, v in metrics.items()}
-        losses = {}
-        if self.decoder is not None:
-            recon = self.decoder(post["stoch"].flatten(-2), post["deter"])  # (B, T, H, W, 3)
-            target = batch["image"].to(recon.dtype) / 255.0
-            losses["image"] = (recon.float() - target.float()).square().sum((-3, -2, -1)).mean()
-        if self.state_decoder is not None:
-            pred = self.state_decoder(feat).float()
-            losses["state"] = (pred - symlog(batch["state"].float())).square().sum(-1).mean()
-        return losses, {}
-
     @torch.no_grad()
     def latent_ranks(self, batch: dict, stoch: torch.Tensor, deter: torch.Tensor) -> dict:
         r"""Effective ranks of the posterior features f_t and of the projections P f_t on a batch.
 
         The collapse monitor (paper §2; ``r2_loss.effective_rank``): a rank falling towards 1 means
         the representation has collapsed onto few directions. The feature rank is every agent's
-        (decoder, DreamerPro and the contrastive agents alike), the projection rank only that of
-        the agents with a projector (r2, infonce). A no-grad forward pass (encoder, posterior,
+        (a baseline's too), the projection rank only that of an agent with a projector P
+        (``world_model.projector``: R2-Dreamer's, or a baseline term's of that name). A no-grad forward pass (encoder, posterior,
         projector) of the (B, T) batch, N = B·T rows, for the updates that are logged.
         Returns {"feature": scalar tensor[, "projection": scalar tensor]}.
         """
@@ -171,7 +159,7 @@ class WorldModel(nn.Module):
         r"""World-model losses on one replay batch (paper §3; scales are applied by the caller).
 
             L_dyn, L_rep = kl_loss(q, p)                                   (free bits 1 nat)
-            L_R2  = redundancy_reduction_loss(P f, sg(e))   over all N = B·T samples
+            L_R2  = redundancy_reduction_loss(P f_t, sg(e_t))   over all N = B·T samples
             L_rew = −log p_r(r_t | f_t)      (two-hot in raw space)
             L_con = −log p_c(1 − is_terminal_t | f_t)
 
@@ -180,8 +168,8 @@ class WorldModel(nn.Module):
                 is_first (B, T), is_terminal (B, T).
             stoch, deter: (B, S, K), (B, D) context latent before step 0.
         Returns:
-            losses: dict name → scalar (unscaled means): dyn, rep, r2 (or image/state for the
-                decoder baseline), reward, cont.
+            losses: dict name → scalar (unscaled means): dyn, rep, r2 (or a baseline term's
+                losses, ``RepresentationTerm.scales``), reward, cont.
             metrics: dict name → scalar tensor (detached).
             post: dict stoch (B, T, S, K), deter (B, T, D), feat (B, T, F) — *not* detached:
                 the replay value loss backpropagates through ``feat`` (paper §3).
@@ -190,7 +178,12 @@ class WorldModel(nn.Module):
         post = self.rssm.observe(stoch, deter, batch["prev_action"], embed, batch["is_first"])
         feat = self.rssm.feature(post["stoch"], post["deter"])  # (B, T, F)
         dyn, rep = kl_loss(post["post_logits"], post["prior_logits"], self.free_nats)  # (B, T)
-        rep_losses, rep_metrics = self.representation_loss(batch, post, feat, embed, (stoch, deter))
+        if self.term is None:  # L_R2 = redundancy_reduction_loss(P f_t, sg(e_t)) over all N = B·T samples
+            flat_feat, flat_embed = feat.reshape(-1, feat.shape[-1]), embed.reshape(-1, embed.shape[-1])  # (N, F), (N, E)
+            r2, r2_metrics = redundancy_reduction_loss(self.projector(flat_feat), flat_embed, self.r2_lambda)
+            rep_losses, rep_metrics = {"r2": r2}, r2_metrics
+        else:  # a baseline's term in place of L_R2 (paper §4)
+            rep_losses, rep_metrics = self.term(self, batch, post, feat, embed, (stoch, deter))
         reward_nll = -self.reward_dist(feat).log_prob(batch["reward"].float())  # (B, T)
         cont_target = 1.0 - batch["is_terminal"].float()
         cont_nll = F.binary_cross_entropy_with_logits(
@@ -200,6 +193,6 @@ class WorldModel(nn.Module):
         with torch.no_grad():
             post_ent = self.rssm.dist(post["post_logits"]).entropy().sum(-1).mean()
             prior_ent = self.rssm.dist(post["prior_logits"]).entropy().sum(-1).mean()
-        metrics = dict(rep_metrics)
+        metrics = {f"{self.rep_loss}/{name}": value for name, value in rep_metrics.items()}
         metrics.update({"post_entropy": post_ent, "prior_entropy": prior_ent})
         return losses, metrics, {"stoch": post["stoch"], "deter": post["deter"], "feat": feat}

@@ -64,3 +64,18 @@ def random_shift(images: torch.Tensor, pad: int = 3, generator: torch.Generator 
     device = generator.device if generator is not None else images.device
     offsets = torch.randint(-pad, pad + 1, (images.shape[0], 2), generator=generator, device=device)  # (B, 2)
     return translate(images, offsets)
+
+
+def shift_batch(batch: dict, pad: int = 3, generator: torch.Generator | None = None) -> dict:
+    r"""The training batch with its images shifted (``random_shift``, one offset per sequence):
+    the paper's augmentation ablation (``--augment shift``), applied by ``Agent.split_sample``.
+
+    Args:
+        batch: dict of (B, T, ...) tensors; ``image`` (B, T, H, W, C) if the agent sees pixels.
+        pad: p, the largest shift in pixels.
+    Returns:
+        a new dict, ``image`` replaced by its shifted copy (a batch without images: the same entries).
+    """
+    if "image" not in batch:
+        return dict(batch)
+    return {**batch, "image": random_shift(batch["image"], pad, generator)}

@@ -1,15 +1,15 @@
 r"""Dreamer-InfoNCE: the contrastive representation loss the paper compares against (paper §4).
 
-It keeps R2-Dreamer's setting, the projected latent y₁ = P f_t (the same bias-free projector
-F → E) and the encoder embedding y₂ = e_t of the same step, and replaces the Barlow-Twins loss
+It keeps R2-Dreamer's setting, the projection P f_t (the same bias-free projector P: F → E)
+and the encoder embedding e_t of the same step, and replaces the Barlow-Twins loss
 with a contrastive one over the N = B·T samples of the batch: sample n must pick its own
 embedding out of all N, the other N − 1 (other sequences and other steps of the same sequence)
 being the negatives.
 
-    ℓ_nm = y₁_n · sg(y₂_m)                                  (N × N logits, no temperature)
+    ℓ_nm = (P f)_n · sg(e_m)                                (N × N logits, no temperature)
     L_InfoNCE = −(1/N) Σ_n log softmax_m(ℓ_nm − max_m' ℓ_nm')[m = n]
 
-There is no normalisation of y₁ or y₂ and no temperature; the row maximum is subtracted for
+There is no normalisation of P f or e and no temperature; the row maximum is subtracted for
 numerical stability only (a constant per row changes neither the loss nor its gradient). In
 the agent the loss enters the total with scale 1.0. This file depends on torch alone.
 """
@@ -24,7 +24,7 @@ def infonce_loss(projected: torch.Tensor, embed: torch.Tensor):
     r"""L_InfoNCE = cross-entropy of the logits P f · sg(e)ᵀ, the diagonal being the positives.
 
     Args:
-        projected: (N, E) projected latents y₁ = P f_t (gradient flows into them: the projector,
+        projected: (N, E) projections P f_t (gradient flows into them: the projector,
             and through f_t the RSSM and the encoder).
         embed: (N, E) encoder embeddings e_t; detached here — sg(e), as for L_R2: the target side
             gets no gradient, the encoder learns through the posterior.
@@ -38,7 +38,7 @@ def infonce_loss(projected: torch.Tensor, embed: torch.Tensor):
     assert projected.ndim == 2 and projected.shape == embed.shape, \
         f"expected two (N, E) tensors, got {tuple(projected.shape)} and {tuple(embed.shape)}"
     embed = embed.detach()  # sg(e): the target side of the loss gets no gradient
-    logits = projected.float() @ embed.float().T  # ℓ = y₁ y₂ᵀ, (N, N)
+    logits = projected.float() @ embed.float().T  # ℓ = (P f) sg(e)ᵀ, (N, N)
     # Row maximum subtracted for stability; not detached (as the official code): its gradient is
     # exactly zero because the softmax cross-entropy is invariant to a constant per row.
     logits = logits - logits.max(dim=1, keepdim=True).values

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from agent import LOSS_SCALES, Agent
+from baselines import batch_transform, representation_term
 from replay import Replay
 
 DEBUG = dict(deter=64, hidden=32, stoch=8, classes=4, blocks=4, depth=4, units=32)
@@ -149,7 +150,7 @@ def test_a_skipped_update_leaves_every_state_but_the_skip_count(rep_loss):
     weights, the slow critic, the return scale, the optimiser's moments, nor DreamerPro's
     prototypes, EMA encoder and projection and their update count (which move before the losses)."""
     torch.manual_seed(0)
-    agent = Agent(OBS, A, model={**DEBUG, "rep_loss": rep_loss})
+    agent = Agent(OBS, A, model={**DEBUG, "representation": representation_term(rep_loss)})
     replay = random_replay(agent)
     agent.update(replay.sample(B, T))
     agent.update(replay.sample(B, T))  # DreamerPro's EMA: m = 1 at the first update, 0.05 after
@@ -231,8 +232,8 @@ def test_parameter_counts_of_the_baselines_equal_the_official_ones():
     two small projections instead (its EMA encoder and projection are not trained, not counted)."""
     obs = {"image": ((64, 64, 3), torch.uint8)}
     with torch.device("meta"):
-        infonce = Agent(obs_space=obs, action_dim=6, model={"rep_loss": "infonce"}).parameter_counts()
-        dreamerpro = Agent(obs_space=obs, action_dim=6, model={"rep_loss": "dreamerpro"})
+        infonce = Agent(obs_space=obs, action_dim=6, model={"representation": representation_term("infonce")}).parameter_counts()
+        dreamerpro = Agent(obs_space=obs, action_dim=6, model={"representation": representation_term("dreamerpro")})
     assert infonce["total"] == 11_843_595 and infonce["projector"] == 2_621_440
     counts = dreamerpro.parameter_counts()
     assert counts["total"] == 9_416_907 and "projector" not in counts
@@ -243,7 +244,7 @@ def test_parameter_counts_of_the_baselines_equal_the_official_ones():
 @pytest.mark.parametrize("rep_loss", ["dreamer", "infonce", "dreamerpro"])
 def test_baseline_agents_update_with_their_own_loss_terms(rep_loss):
     torch.manual_seed(0)
-    agent = Agent(OBS, A, model={**DEBUG, "rep_loss": rep_loss})
+    agent = Agent(OBS, A, model={**DEBUG, "representation": representation_term(rep_loss)})
     replay = random_replay(agent)
     sample = replay.sample(B, T)
     before = snapshot(agent)
@@ -266,7 +267,7 @@ def test_baseline_agents_update_with_their_own_loss_terms(rep_loss):
 
 def test_augment_shift_trains_on_one_integer_shift_per_sequence():
     from baselines.augment import translate
-    agent = make_agent(augment="shift")
+    agent = make_agent(transform=batch_transform("shift"))
     sample = random_replay(agent).sample(B, T)
     torch.manual_seed(5)
     batch, _, _ = agent.split_sample(sample)

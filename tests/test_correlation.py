@@ -77,7 +77,7 @@ def test_summary_sees_a_perfect_match_and_a_collapse():
 def tiny_agent_and_replay(seed=0):
     torch.manual_seed(seed)
     obs_space = {"image": ((16, 16, 3), np.uint8)}
-    agent = Agent(obs_space, 2, model={**TINY, "rep_loss": "r2"}).eval()
+    agent = Agent(obs_space, 2, model=TINY).eval()
     spec = replay_spec(obs_space, 2, TINY["stoch"], TINY["classes"], TINY["deter"])
     replay = Replay(2 * 30, 2, spec, seed=seed)
     generator = torch.Generator().manual_seed(seed + 1)

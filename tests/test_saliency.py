@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from agent import Agent
+from baselines import representation_term
 from tools import _common, saliency
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -24,7 +25,7 @@ def tiny_agent(rep_loss="r2", size=16, seed=0):
     """A tiny agent that reacts to its image: the actor's and critic's output layers (initialised
     at or near zero) re-drawn, the posterior's output layer scaled up so that z_t follows e_t."""
     torch.manual_seed(seed)
-    agent = Agent({"image": ((size, size, 3), np.uint8)}, 2, model={**TINY, "rep_loss": rep_loss})
+    agent = Agent({"image": ((size, size, 3), np.uint8)}, 2, model={**TINY, "representation": representation_term(rep_loss)})
     with torch.no_grad():
         agent.behavior.actor.net[-1].weight.normal_(0.0, 1.0)
         critic = agent.behavior.critic.net[-1]  # logits peaked on the middle bins: values of order 1
