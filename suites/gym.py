@@ -1,37 +1,31 @@
-r"""Any gymnasium env as a task: ``gym:<EnvId>``, or ``gym:<module>:<EnvId>`` to import
-``<module>`` first (the package whose import registers the env), in the observation format of
-``envs``. docs/own_env.md shows how to bring an env of your own.
+r"""Any gymnasium env as a task, in the observation format of ``envs``: ``gym:<EnvId>``, or
+``gym:<module>:<EnvId>`` to import ``<module>`` (the one whose import registers the env) first.
+docs/own_env.md shows how to bring an env of your own.
 
-Observations (``GymEnv`` below has the details):
+Observations: a Box (H, W, 3) uint8 is an image, ``image`` at the run's size; any other Box is
+``state``, flattened, float32, and a Discrete observation its one-hot; a Dict gives ``image``
+from its one image entry and ``state`` from its other entries concatenated in sorted key order.
+``obs="pixels"`` on an env without an image gives its ``rgb_array`` render as ``image``, alone
+as DMC from pixels (a Dict's vector entries stay ``state``); ``obs="state"`` gives ``state``
+alone. Images are resized by area averaging (pillow's box filter): each output pixel is the
+mean of the source pixels it covers, for an integer factor exactly the block mean, so a large
+render shrinks without aliasing into a frame anyone can recompute with numpy (pillow's bilinear
+filter, Atari's, averages too but with triangular weights reaching into the neighbours).
+gymnasium's MuJoCo envs render at the run's size directly (their ``width`` and ``height``).
 
-* a Box of shape (H, W, 3) and dtype uint8 is an image: ``image``, resized to the run's size;
-* any other Box is a vector: ``state``, flattened, float32; a Discrete observation is its one-hot;
-* a Dict gives both: ``image`` from its one image entry, ``state`` from its vector (and
-  Discrete) entries concatenated in sorted key order;
-* ``obs="pixels"`` on an env without an image observation gives the env's ``rgb_array`` render
-  as ``image`` and nothing else, as DMC does (``state`` only for a Dict's vector entries);
-  ``obs="state"`` gives ``state`` alone and needs a vector observation.
-
-Images are resized with pillow's box filter (area averaging): each output pixel is the mean of
-the source pixels it covers, so a thin object in a large render fades instead of flickering in
-and out as a point sampler or a fixed-support bilinear kernel would make it (for an integer
-factor the result is exactly the block mean). MuJoCo envs of gymnasium render at the run's size
-directly (their ``width`` and ``height``), so nothing is resized there.
-
-Actions: a Box with finite bounds takes a ∈ [−1, 1]^A, clipped to [−1, 1] and mapped linearly
-to low + (a + 1)/2 · (high − low) (reshaped to the Box's shape); a Discrete(n) takes a one-hot
-of shape (n,) (``discrete`` True, ``action_dim`` n; index i is the env's action start + i).
+Actions: a Box with finite bounds takes a ∈ [−1, 1]^A, clipped to [−1, 1] and mapped to
+low + (a + 1)/2 · (high − low); a Discrete(n) takes a one-hot of shape (n,) (``discrete``,
+``action_dim`` n; index i is the env's action start + i).
 
 Episodes: ``terminated`` sets ``is_terminal`` and ``is_last``, ``truncated`` (gymnasium's
-TimeLimit wrapper, which ``gymnasium.make`` adds from the registered ``max_episode_steps``)
-``is_last`` only. The action repeat sums the rewards and stops at the episode's end. The seed
-goes to the first ``reset`` only (``reset(seed=seed)``); later resets continue the env's own
-generator, as gymnasium intends.
+TimeLimit, from the registered ``max_episode_steps``) ``is_last`` only; the action repeat sums
+rewards and stops at the episode's end; the seed goes to the first ``reset`` only, later resets
+continue the env's own generator, as gymnasium intends.
 
-Unknown ids, spaces this format cannot hold (Tuple, MultiDiscrete, MultiBinary, Text, a Box
-action with infinite bounds, ...) and a missing module are one-line ``ValueError``s. The env is
-built by name, so it builds alike in ``VectorEnv``'s worker processes: an env registered by a
-module must be named ``gym:<module>:<EnvId>`` for the workers to import that module.
+Unknown ids, a missing module and spaces the format cannot hold (Tuple, MultiDiscrete,
+MultiBinary, a Box action with infinite bounds, ...) are one-line ``ValueError``s. An env is
+built from its name alone, so it builds alike in ``VectorEnv``'s worker processes: an env that
+a module registers must be named ``gym:<module>:<EnvId>`` for the workers to import it.
 """
 
 from __future__ import annotations
@@ -41,8 +35,7 @@ import importlib
 
 import numpy as np
 
-from suites import rendering
-from suites import FLAGS, check_action, check_obs_args, check_onehot, check_size
+from suites import FLAGS, check_action, check_obs_args, check_onehot, check_size, rendering
 
 PREFIX = "gym:"
 LISTING = ("Any gymnasium env also works as gym:<EnvId> (e.g. gym:CartPole-v1), or as "
@@ -55,11 +48,7 @@ def is_name(task) -> bool:
 
 
 def parse_name(task: str) -> tuple[str | None, str]:
-    """Split ``gym:<EnvId>`` into (None, EnvId) and ``gym:<module>:<EnvId>`` into (module, EnvId).
-
-    Raises:
-        ValueError: not of either form.
-    """
+    """(None, EnvId) of ``gym:<EnvId>``, (module, EnvId) of ``gym:<module>:<EnvId>``; else ValueError."""
     parts = task[len(PREFIX):].split(":") if is_name(task) else []
     if len(parts) not in (1, 2) or not all(part.strip() == part and part for part in parts):
         raise ValueError(f"a gymnasium task is gym:<EnvId> or gym:<module>:<EnvId>, got {task!r}")
@@ -67,12 +56,8 @@ def parse_name(task: str) -> tuple[str | None, str]:
 
 
 def check_name(task: str):
-    """The registered ``EnvSpec`` of ``task``, importing its module first when it names one.
-
-    Raises:
-        ValueError: a malformed name, a module that is not installed, or an id gymnasium does
-            not know (one line with gymnasium's close matches).
-    """
+    """The registered ``EnvSpec`` of ``task``, its module imported first; a one-line ValueError for
+    a malformed name, a module that is not installed or an unknown id (with gymnasium's close matches)."""
     module, env_id = parse_name(task)
     import gymnasium
 
@@ -105,9 +90,7 @@ def hint(task: str) -> str:
 
 def make(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_repeat: int = 2,
          **kwargs) -> "GymEnv":
-    """Build the env of ``gym:[<module>:]<EnvId>`` (keyword arguments: those of ``GymEnv``;
-    ``fast_render``, which ``envs.make_env`` passes to every MuJoCo suite, is ignored)."""
-    kwargs.pop("fast_render", None)
+    """Build the env of ``gym:[<module>:]<EnvId>`` (keyword arguments: those of ``GymEnv``)."""
     return GymEnv(task, seed, obs=obs, size=size, action_repeat=action_repeat, **kwargs)
 
 
@@ -119,11 +102,6 @@ def resize(frame: np.ndarray, height: int, width: int) -> np.ndarray:
     if frame.shape[:2] == (height, width):
         return frame
     return np.asarray(Image.fromarray(frame).resize((width, height), Image.BOX))
-
-
-def _is_image(space) -> bool:
-    """An image observation: a Box of shape (H, W, 3) and dtype uint8."""
-    return len(space.shape or ()) == 3 and space.shape[-1] == 3 and space.dtype == np.uint8
 
 
 def _vector_size(space, where: str) -> int:
@@ -151,7 +129,7 @@ class GymEnv:
     flags = FLAGS
 
     def __init__(self, task: str, seed: int = 0, obs: str = "pixels", size=(64, 64),
-                 action_repeat: int = 2, time_limit: int | None = None):
+                 action_repeat: int = 2, time_limit: int | None = None, fast_render: bool = False):
         """Make the env.
 
         Args:
@@ -161,6 +139,7 @@ class GymEnv:
             size: (height, width) of ``image``.
             action_repeat: env steps per agent step.
             time_limit: env steps per episode (gymnasium's TimeLimit); None: the registered one.
+            fast_render: MuJoCo envs only: no shadows, multisampling or reflections (faster).
         """
         check_obs_args(obs, action_repeat)
         self._height, self._width = check_size(size)
@@ -182,6 +161,8 @@ class GymEnv:
             options["max_episode_steps"] = int(time_limit)
         self._env = gymnasium.make(spec.id, **options)
         self._can_render = bool(options.get("render_mode"))
+        if fast_render and self._mujoco:  # before the first render creates the GL context
+            rendering.apply_fast_render(self._env.unwrapped.model)
         self._rendered_once, self._done, self._first_reset, self._closed = False, True, True, False
         try:
             self._layout(self._env.observation_space, self._env.action_space)
@@ -201,7 +182,8 @@ class GymEnv:
         where = self.task
         entries = (dict(observation_space.spaces) if isinstance(observation_space, spaces.Dict)
                    else {None: observation_space})
-        images = sorted(key for key, space in entries.items() if isinstance(space, spaces.Box) and _is_image(space))
+        images = sorted(key for key, space in entries.items() if isinstance(space, spaces.Box)
+                        and len(space.shape) == 3 and space.shape[-1] == 3 and space.dtype == np.uint8)
         if len(images) > 1:
             raise ValueError(f"{where}: a Dict observation with {len(images)} images ({', '.join(images)}) "
                              "is not supported (one (H, W, 3) uint8 entry at most)")
@@ -244,7 +226,6 @@ class GymEnv:
     def _render(self) -> np.ndarray:
         """The env's ``rgb_array`` frame (tools/bench.py times every env's ``_render``)."""
         from gymnasium.error import DependencyNotInstalled
-
         if not self._can_render:
             raise RuntimeError(f"{self.task} cannot render rgb_array frames")
         if self._mujoco and not self._rendered_once:

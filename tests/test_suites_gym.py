@@ -21,9 +21,7 @@ PAGE = ROOT / "docs" / "own_env.md"
 
 
 def onehot(index, dim):
-    action = np.zeros(dim, np.float32)
-    action[index] = 1.0
-    return action
+    return np.eye(dim, dtype=np.float32)[index]
 
 
 def one_line_error(call, *parts):
@@ -37,17 +35,17 @@ def one_line_error(call, *parts):
 
 # ------------------------------------------------------------------------------ a custom env
 class Counter(gymnasium.Env):
-    """Dict observation (an image and vectors under unsorted keys); reward t at its t-th step;
+    """Dict observation (an image and vectors, keys not in sorted order); reward t at its t-th step;
     action 1 of Discrete(3, start=-1) terminates; records the seeds its resets get."""
 
     metadata = {"render_modes": [], "log_keys": ["log_steps"]}
 
     def __init__(self):
-        self.observation_space = gymnasium.spaces.Dict({
-            "zeta": gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float64),
-            "camera": gymnasium.spaces.Box(0, 255, (32, 48, 3), np.uint8),
-            "alpha": gymnasium.spaces.Discrete(3),
-            "mid": gymnasium.spaces.Box(-1.0, 1.0, (1, 2), np.float32)})
+        self.observation_space = gymnasium.spaces.Dict([  # pairs: gymnasium keeps their order
+            ("zeta", gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float64)),
+            ("camera", gymnasium.spaces.Box(0, 255, (32, 48, 3), np.uint8)),
+            ("alpha", gymnasium.spaces.Discrete(3)),
+            ("mid", gymnasium.spaces.Box(-1.0, 1.0, (1, 2), np.float32))])
         self.action_space = gymnasium.spaces.Discrete(3, start=-1)
         self.seeds, self.actions, self.t = [], [], 0
         self.frame = (np.random.default_rng(0).integers(0, 64, (32, 48, 3)) * 4).astype(np.uint8)
@@ -85,7 +83,9 @@ for name, obs_space, act_space in [
         ("TestInfiniteBox-v0", spaces.Box(-1, 1, (2,)), spaces.Box(-np.inf, np.inf, (2,))),
         ("TestChannelsFirst-v0", spaces.Box(0, 255, (3, 8, 8), np.uint8), spaces.Discrete(2)),
         ("TestTwoImages-v0", spaces.Dict(a=spaces.Box(0, 255, (8, 8, 3), np.uint8),
-                                         b=spaces.Box(0, 255, (8, 8, 3), np.uint8)), spaces.Discrete(2))]:
+                                         b=spaces.Box(0, 255, (8, 8, 3), np.uint8)), spaces.Discrete(2)),
+        ("TestNoRender-v0", spaces.Box(-1, 1, (2,)), spaces.Discrete(2)),
+        ("TestImageOnly-v0", spaces.Box(0, 255, (8, 8, 3), np.uint8), spaces.Discrete(2))]:
     gymnasium.register(name, entry_point=Unsupported, max_episode_steps=10,
                        kwargs=dict(observation_space=obs_space, action_space=act_space))
 
@@ -176,7 +176,7 @@ def test_pendulum_action_rescaling_and_dynamics_by_hand():
     new_speed = speed + (3 * 10.0 / 2 * math.sin(theta) + 3.0 * 1.0) * 0.05
     new_theta = theta + new_speed * 0.05
     np.testing.assert_allclose(obs["state"], [math.cos(new_theta), math.sin(new_theta), new_speed], rtol=1e-5)
-    for action, torque in [(-1.0, -2.0), (1.0, 2.0), (-0.25, -0.5), (7.0, 2.0)]:  # 7 clipped to 1
+    for action, torque in [(-1.0, -2.0), (1.0, 2.0), (-0.25, -0.5)]:
         env.step(np.float32([action]))
         assert env._env.unwrapped.last_u == pytest.approx(torque)
     with pytest.raises(ValueError, match="shape"):
@@ -199,10 +199,14 @@ def test_mujoco_env_from_pixels_renders_at_the_run_size():
         reference.step(np.float32([3.0]))
     np.testing.assert_array_equal(obs["image"], reference.render())
     assert env.render(32).shape == (32, 32, 3)
+    fast = gym.make("gym:InvertedPendulum-v5", 5, obs="pixels", fast_render=True)
+    assert fast._env.unwrapped.model.vis.quality.offsamples == 0 and fast.reset()["image"].shape == (64, 64, 3)
+    fast.close()
     for _ in range(100):  # pushing one way tips the pole past 0.2 rad: terminated
         if obs["is_last"]:
             break
-        obs = env.step(np.float32([1.0]))
+        obs = env.step(np.float32([7.0]))  # clipped to 1 (MuJoCo keeps the control it is given)
+        assert env._env.unwrapped.data.ctrl[0] == pytest.approx(3.0)
     assert obs["is_terminal"] and obs["is_last"]
     env.close()
     reference.close()
@@ -230,12 +234,7 @@ def test_errors_are_one_line():
     one_line_error(lambda: gym.make("gym:TestCounter-v0", 0, obs="state", size=(0, 4)), "size")
     one_line_error(lambda: gym.make("gym:TestCounter-v0", 0, obs="rgb"), "obs")
     # A vector env that cannot render, from pixels; an image-only env from state.
-    one_line_error(lambda: gym.make("gym:TestMultiBinary-v0", 0, obs="pixels"), "MultiBinary")
-    gymnasium.register("TestNoRender-v0", entry_point=Unsupported, max_episode_steps=10, kwargs=dict(
-        observation_space=spaces.Box(-1, 1, (2,)), action_space=spaces.Discrete(2)))
     one_line_error(lambda: gym.make("gym:TestNoRender-v0", 0, obs="pixels"), "--obs state")
-    gymnasium.register("TestImageOnly-v0", entry_point=Unsupported, max_episode_steps=10, kwargs=dict(
-        observation_space=spaces.Box(0, 255, (8, 8, 3), np.uint8), action_space=spaces.Discrete(2)))
     one_line_error(lambda: gym.make("gym:TestImageOnly-v0", 0, obs="state"), "--obs pixels")
     assert gym.hint("CartPole-v1") == "did you mean gym:CartPole-v1? " and gym.hint("walker_walk") == ""
 
@@ -319,7 +318,10 @@ def test_through_envs_vector_env_and_train(tmp_path):
     vector = envs.VectorEnv("gym:CartPole-v1", 0, 2, obs="state", action_repeat=1)
     try:
         assert vector.discrete and vector.action_dim == 2 and vector.obs_space["state"][0] == (4,)
-        assert vector.step(np.eye(2, dtype=np.float32))["state"].shape == (2, 4)
+        first = vector.reset()
+        assert first["state"].shape == (2, 4) and first["is_first"].all()
+        np.testing.assert_array_equal(first["state"][1], gymnasium.make("CartPole-v1").reset(seed=1)[0])
+        assert vector.step(np.eye(2, dtype=np.float32))["reward"].tolist() == [1.0, 1.0]
     finally:
         vector.close()
     code = train.cli(["--task", "gym:CartPole-v1", "--recipe", "smoke", "--obs", "state", "--steps", "300",
