@@ -142,8 +142,9 @@ class WorldModel(nn.Module):
         The collapse monitor (paper §2; ``r2_loss.effective_rank``): a rank falling towards 1 means
         the representation has collapsed onto few directions. The feature rank is every agent's
         (a baseline's too), the projection rank only that of an agent with a projector P
-        (``world_model.projector``: R2-Dreamer's, or a baseline term's of that name). A no-grad forward pass (encoder, posterior,
-        projector) of the (B, T) batch, N = B·T rows, for the updates that are logged.
+        (``world_model.projector``: R2-Dreamer's, or a baseline term's of that name). A no-grad
+        forward pass (encoder, posterior, projector) of the (B, T) batch, N = B·T rows, for the
+        updates that are logged.
         Returns {"feature": scalar tensor[, "projection": scalar tensor]}.
         """
         embed = self.encoder(batch)
@@ -179,7 +180,8 @@ class WorldModel(nn.Module):
         feat = self.rssm.feature(post["stoch"], post["deter"])  # (B, T, F)
         dyn, rep = kl_loss(post["post_logits"], post["prior_logits"], self.free_nats)  # (B, T)
         if self.term is None:  # L_R2 = redundancy_reduction_loss(P f_t, sg(e_t)) over all N = B·T samples
-            flat_feat, flat_embed = feat.reshape(-1, feat.shape[-1]), embed.reshape(-1, embed.shape[-1])  # (N, F), (N, E)
+            flat_feat = feat.reshape(-1, feat.shape[-1])  # (N, F)
+            flat_embed = embed.reshape(-1, embed.shape[-1])  # (N, E)
             r2, r2_metrics = redundancy_reduction_loss(self.projector(flat_feat), flat_embed, self.r2_lambda)
             rep_losses, rep_metrics = {"r2": r2}, r2_metrics
         else:  # a baseline's term in place of L_R2 (paper §4)

@@ -233,7 +233,8 @@ def test_parameter_counts_of_the_baselines_equal_the_official_ones():
     obs = {"image": ((64, 64, 3), torch.uint8)}
     with torch.device("meta"):
         infonce = Agent(obs_space=obs, action_dim=6, model={"representation": representation_term("infonce")}).parameter_counts()
-        dreamerpro = Agent(obs_space=obs, action_dim=6, model={"representation": representation_term("dreamerpro")})
+        dreamerpro = Agent(obs_space=obs, action_dim=6,
+                           model={"representation": representation_term("dreamerpro")})
     assert infonce["total"] == 11_843_595 and infonce["projector"] == 2_621_440
     counts = dreamerpro.parameter_counts()
     assert counts["total"] == 9_416_907 and "projector" not in counts
