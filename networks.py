@@ -184,7 +184,7 @@ class MLPEncoder(nn.Module):
 
 
 class Projector(nn.Module):
-    r"""The R2 projector z_t = P f_t, one trainable bias-free Linear F → E (paper §2).
+    r"""The R2 projector P: f_t → P f_t, one trainable bias-free Linear F → E (paper §2).
 
     Shapes: (..., F) → (..., E).
     """
