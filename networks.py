@@ -10,7 +10,7 @@ r"""Network building blocks of R2-Dreamer (paper §2: DreamerV3's architecture, 
 * ``Projector`` — the bias-free linear map F → E of the R2 loss (paper §2).
 
 Every layer here is the plain definition; ``fast/`` holds tested drop-in replacements that
-``fast.enable()`` switches on (``fast/rmsnorm.py`` for ``RMSNorm.forward``). The decoder of
+``fast.apply(agent)`` puts on one agent's layers (``fast/rmsnorm.py`` for ``RMSNorm.forward``). The decoder of
 the DreamerV3 baseline is ``baselines/decoder.py``.
 
 Shapes: N rows of a flattened batch, H×W×C an image (channels last), F feature, E embedding.

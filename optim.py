@@ -2,8 +2,8 @@ r"""Optimisation of R2-Dreamer: LaProp, adaptive gradient clipping and the warm-
 
 One LaProp optimiser with one learning rate trains every module (encoder, RSSM, heads,
 projector, actor and critic) from one summed loss. Gradients are clipped per tensor by AGC
-before the step. This file depends on torch alone. (``fast.enable()`` replaces
-``LaProp.step`` with its multi-tensor form, fast/laprop.py: the same update and state.)
+before the step. This file depends on torch alone. (``fast.apply(agent)`` gives the agent's
+LaProp its multi-tensor step, fast/laprop.py: the same update and state.)
 """
 
 from __future__ import annotations

@@ -145,7 +145,7 @@ class RSSM(nn.Module):
 
         The arguments come in ``obs_step``'s order, each with a time axis after the batch one
         (the start state has none). The prior logits are computed afterwards, in one batch, from
-        every posterior h_t: they are needed only for the KL. (``fast.enable()`` wraps this loop
+        every posterior h_t: they are needed only for the KL. (``fast.apply`` wraps this loop
         so that each layer applied at every step forms its weight gradient in one matmul:
         fast/weight_tape.py.)
 

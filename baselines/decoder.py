@@ -3,7 +3,7 @@ r"""DreamerV3's image decoder: the reconstruction baseline the paper compares ag
 R2-Dreamer removes this decoder (paper §2); ``--rep-loss dreamer`` puts it back, and the world
 model's loss then reconstructs the image from the latent state instead of L_R2. The decoder is
 written in the plain form the paper's DreamerV3 uses, nearest 2× upsampling then a 5×5
-convolution; ``fast.enable()`` computes each such pair in its exact sub-pixel form
+convolution; ``fast.apply(agent)`` computes each such pair in its exact sub-pixel form
 (fast/upsample_conv.py: the same function and parameters, 36 % of the multiply-adds).
 
 Shapes: N rows of a flattened batch, H×W×C an image (channels last), S·K flat stoch, D deter.

@@ -22,7 +22,7 @@ attribute of ``torch.nn.Linear``, of ``torch.optim`` or of the project's classes
 at import or when applying: another ``nn.Linear`` in the same process, or another agent, keeps
 its plain form. The swapped classes add no parameters or buffers (the forms' caches are
 plain attributes), so ``state_dict`` keys and checkpoints are the same in both forms, and
-an instance pickles and copies with its form. ``isinstance`` sees the plain class.
+an instance pickles and copies with its form; ``isinstance(layer, nn.Linear)`` stays true.
 
 The two-hot distributions are made afresh at every call: their fast form is put on the
 modules that make them (``made_by``), whose methods then return them in the fast form.
@@ -67,17 +67,17 @@ class Form(NamedTuple):
 
 
 FORMS = (
-    # plain form (the definition)                 fast form (fast/…)            what it saves
-    Form(networks.RMSNorm, "forward",             rmsnorm.forward,              "passes over memory, float32 copies"),
-    Form(rssm.RSSM, "observe",                    weight_tape.observe,          "T weight-gradient matmuls → 1 a layer"),
-    Form(optim.LaProp, "step",                    laprop.step,                  "per-tensor ops → multi-tensor ops"),
-    Form(decoder.ConvDecoder, "upsample_conv",    upsample_conv.upsample_conv,  "64 % of the decoder's multiply-adds"),
-    Form(nn.Linear, "forward",                    linear.forward,               "MKL's slower transposed-weight GEMM (CPU)"),
-    Form(rssm.RSSM, "core",                       gru.core,                     "the block-GRU's copies (no gradient)"),
-    Form(distributions.TwoHot, "mean",            twohot.mean,                  "255-wide products and row sums",
+    # plain form (the definition)              fast form (fast/…)              what it saves
+    Form(networks.RMSNorm, "forward",          rmsnorm.forward,                "passes over memory, float32 copies"),
+    Form(rssm.RSSM, "observe",                 weight_tape.observe,            "T weight-grad matmuls → 1 a layer"),
+    Form(optim.LaProp, "step",                 laprop.step,                    "per-tensor ops → multi-tensor ops"),
+    Form(decoder.ConvDecoder, "upsample_conv", upsample_conv.upsample_conv,    "64 % of the decoder's multiply-adds"),
+    Form(nn.Linear, "forward",                 linear.forward,                 "MKL's slower NT GEMM (CPU)"),
+    Form(rssm.RSSM, "core",                    gru.core,                       "the block-GRU's copies (no gradient)"),
+    Form(distributions.TwoHot, "mean",         twohot.mean,                    "255-wide products and row sums",
          made_by=((world_model.WorldModel, "reward_dist"), (behavior.ActorCritic, "value"))),
-    Form(DreamerProHead, "embed_views",           dreamerpro.embed_views,       "DreamerPro without augmentation:"),
-    Form(DreamerProHead, "target_projections",    dreamerpro.target_projections, "  encoding its unshifted views again"),
+    Form(DreamerProHead, "embed_views",        dreamerpro.embed_views,         "DreamerPro without augmentation:"),
+    Form(DreamerProHead, "target_projections", dreamerpro.target_projections,  "  its unshifted views again"),
 )
 
 _made: dict = {}   # (plain class, names) → its fast class
