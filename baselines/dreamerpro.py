@@ -26,9 +26,8 @@ What the world model does differently (the official ``_cal_grad``):
   latents written back to the replay) comes from the usual pass over the *unaugmented* batch.
 * On top of it, a second pass (``terms.DreamerProTerm``): ``augment`` doubles the batch to 2B
   sequences (first B = view 1, last B = view 2, every other entry of the batch repeated), the
-  online encoder embeds them
-  (with gradient), and the RSSM filters them (``observe``, with gradient) from the same context
-  latent as the clean pass, repeated twice. The two views' embeddings are computed once, in that
+  online encoder embeds them (with gradient), and the RSSM filters them (``observe``, with
+  gradient) from the same context latent as the clean pass, repeated twice. The two views' embeddings are computed once, in that
   one 2B pass, and serve both L_swav (through g_o) and, through the posterior f_t of the augmented
   pass, L_temp. The KL of the augmented pass is not used.
 
