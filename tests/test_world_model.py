@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+import baselines
 import world_model as world_model_module
 from distributions import twohot
 from r2_loss import redundancy_reduction_loss
@@ -152,7 +153,8 @@ def test_projector_maps_features_to_embedding_size():
 
 def test_decoder_baseline_replaces_r2_with_the_reconstruction_loss():
     """The ``rep_loss="dreamer"`` baseline (paper §4): Σ_pixels (x̂ − o/255)², mean over B·T."""
-    model = WorldModel({"image": ((16, 16, 3), torch.uint8)}, A, rep_loss="dreamer", **SIZES)
+    model = WorldModel({"image": ((16, 16, 3), torch.uint8)}, A, representation=baselines.representation_term("dreamer"),
+                       **SIZES)
     batch = make_batch(seed=6)
     torch.manual_seed(3)
     losses, _, post = model.loss(batch, *context(model))
@@ -163,5 +165,5 @@ def test_decoder_baseline_replaces_r2_with_the_reconstruction_loss():
     torch.testing.assert_close(losses["image"], expected)
     ranks = model.latent_ranks(batch, *context(model))  # no projector: the feature rank alone
     assert set(ranks) == {"feature"} and 1.0 <= ranks["feature"].item() <= 4 * 4 + 32
-    with pytest.raises(ValueError):
-        WorldModel({"image": ((16, 16, 3), torch.uint8)}, A, rep_loss="nope", **SIZES)
+    with pytest.raises(ValueError, match="nope"):
+        baselines.representation_term("nope")
