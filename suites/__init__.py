@@ -2,9 +2,12 @@ r"""The benchmark suites behind ``envs.make_env``, and what every suite shares.
 
 ``suites/dmc.py`` holds DeepMind Control (paper §4), ``suites/dmc_subtle.py`` the edits that
 make DMC-Subtle from DMC, ``suites/metaworld.py`` Meta-World MT1, ``suites/synthetic.py`` the
-synthetic test task (the other suites name themselves). Shared here: the bool keys of the
-observation format (documented in ``envs``), the checks of the arguments every env takes, the
-import of a MuJoCo suite after the GL backend is chosen, and a numpy fix for dm_control.
+synthetic test task (the other suites name themselves). Beside them, the env plumbing the
+suites share: ``suites/rendering.py`` (MuJoCo's OpenGL backend) and ``suites/vector_env.py``
+(several envs stepped in worker processes). They import nothing of the project above them
+(``envs``, ``infra/``, ``train``). Shared here: the bool keys of the observation format
+(documented in ``envs``), the checks of the arguments every env takes, the import of a MuJoCo
+suite after the GL backend is chosen, and a numpy fix for dm_control.
 """
 
 from __future__ import annotations

@@ -8,6 +8,8 @@ observation (is_first True, reward 0), ignoring that step's action for env i.
 from __future__ import annotations
 
 import functools
+import sys
+from multiprocessing import resource_tracker
 
 import numpy as np
 
@@ -107,8 +109,6 @@ def _start_quiet_resource_tracker() -> None:
     """Start multiprocessing's resource tracker (it unlinks the workers' semaphores should the main
     process die) with its leak warning off: it starts with the interpreter's -W options, and after
     a kill -9 of the main process the leak it would report is the one it then cleans up."""
-    import sys
-    from multiprocessing import resource_tracker
     option = "ignore::UserWarning:multiprocessing.resource_tracker"
     sys.warnoptions.append(option)
     try:

@@ -198,7 +198,7 @@ class Job:
 
 def import_train():
     """train.py's module (``Config``, ``parse_args``, ``check_config``), nothing rendered."""
-    _common.import_envs_quietly()  # check_config imports envs: no backend probing
+    _common.import_envs_quietly()  # train imports envs: no backend probing
     import train
     return train
 
