@@ -10,7 +10,8 @@ import torch
 import config
 import train
 from agent import LOSS_SCALES, Agent
-from baselines.augment import random_shift
+import baselines
+from baselines.augment import random_shift, shift_batch
 from baselines.dreamerpro import DreamerProHead
 from distributions import BoundedNormal
 from behavior import ActorCritic, ReturnNormalizer
@@ -28,8 +29,11 @@ def defaults(function) -> dict:
 
 def test_module_defaults_equal_the_config():
     world_model = defaults(WorldModel.__init__)
-    for name in ("unimix", "free_nats", "r2_lambda", "bins", "rep_loss", *config.MODEL_FIELDS):
+    for name in ("unimix", "free_nats", "r2_lambda", "bins", *config.MODEL_FIELDS):
         assert world_model[name] == getattr(CFG, name), name
+    # The default representation term is R2's own (rep_loss "r2"), the default batch is unaugmented.
+    assert world_model["representation"] is None and baselines.representation_term(CFG) is None
+    assert CFG.rep_loss == "r2" and CFG.augment == "none" and baselines.batch_transform(CFG) is None
     rssm = defaults(RSSM.__init__)
     for name in ("deter", "hidden", "stoch", "classes", "blocks", "unimix"):
         assert rssm[name] == getattr(CFG, name), name
@@ -51,7 +55,7 @@ def test_module_defaults_equal_the_config():
     agent = defaults(Agent.__init__)
     assert (agent["lr"], tuple(agent["betas"]), agent["eps"], agent["agc"], agent["agc_pmin"], agent["warmup"]) == \
         (CFG.lr, (CFG.beta1, CFG.beta2), CFG.eps, CFG.agc, CFG.agc_pmin, CFG.warmup)
-    assert (agent["augment"], agent["shift_pad"]) == (CFG.augment, CFG.shift_pad)
+    assert agent["transform"] is None
     assert defaults(random_shift)["pad"] == CFG.shift_pad
     assert defaults(BoundedNormal.__init__) == {"min_std": CFG.min_std, "max_std": CFG.max_std}
     pro = defaults(DreamerProHead.__init__)
@@ -94,7 +98,8 @@ def test_build_agent_hands_every_number_to_the_modules():
     group = agent.optimizer.param_groups[0]
     assert (group["betas"], group["eps"]) == ((0.8, 0.99), 1e-8)
     assert (agent.lr, agent.agc, agent.agc_pmin, agent.warmup) == (1e-4, 0.5, 1e-2, 10)
-    assert (ac.min_std, ac.max_std, agent.augment, agent.shift_pad) == (0.2, 0.8, "shift", 2)
+    assert (ac.min_std, ac.max_std) == (0.2, 0.8)
+    assert agent.transform.func is shift_batch and agent.transform.keywords == {"pad": 2}
     linear = lambda mlp: sum(isinstance(m, torch.nn.Linear) for m in mlp.modules())  # noqa: E731
     assert (linear(ac.actor), linear(ac.critic)) == (2 + 1, 1 + 1)  # hidden layers + the output layer
     pro = train.build_agent(dataclasses.replace(cfg, rep_loss="dreamerpro", pro_prototypes=100, pro_dim=8,
