@@ -5,7 +5,8 @@ DMC-Subtle (five DMC tasks whose task-critical object is shrunk), Meta-World MT1
 manipulation tasks, metric the success rate; ``suites/metaworld.py``), the Distracting Control
 Suite (the 20 DMC tasks as ``dcs_<task>`` with colour, camera and background distractions, an
 optional extra; ``suites/distracting.py``) and ``synthetic_dot``, a tiny numpy-only pixel task
-for fast tests (``suites/synthetic.py``). This file holds the task
+for fast tests (``suites/synthetic.py``); any gymnasium env is a task as ``gym:<EnvId>`` or
+``gym:<module>:<EnvId>`` (``suites/gym.py``; docs/own_env.md). This file holds the task
 names, ``make_env`` and the observation format; DMC is ``suites/dmc.py`` (DMC-Subtle's edits of
 its models are in ``suites/dmc_subtle.py``); the argument checks that all suites share are in
 ``suites/__init__.py``.
@@ -42,7 +43,7 @@ import difflib
 import functools
 
 from suites import check_obs_args, rendering, vector_env
-from suites import atari, crafter, distracting, dmc, memory_maze
+from suites import atari, crafter, distracting, dmc, gym, memory_maze
 from suites.dmc import DMCEnv  # noqa: F401  (part of this interface)
 from suites.dmc_subtle import SUBTLE_TASKS
 from suites.metaworld import METAWORLD_NAMES, MetaWorldEnv
@@ -81,18 +82,22 @@ def list_tasks() -> str:
         lines += ["  " + "  ".join(names[start:start + 4]) for start in range(0, len(names), 4)]
     lines.append("Any other dm_control suite task also works as <domain>_<task>, "
                  "e.g. cartpole_two_poles.")
+    lines.append(gym.LISTING)
     return "\n".join(lines)
 
 
 def check_task(name: str) -> str:
     """Return the suite of a task name ("dmc", "dmc_subtle", "metaworld", "distracting",
-    "atari", "crafter", "memorymaze", "synthetic").
+    "atari", "crafter", "memorymaze", "synthetic", "gym").
 
     Raises:
         ValueError: one line naming the closest known tasks and the listing command.
     """
     if not isinstance(name, str):
         raise ValueError(f"task name must be a string, got {type(name).__name__}")
+    if gym.is_name(name):  # gym:<EnvId> or gym:<module>:<EnvId>, any gymnasium env (suites/gym.py)
+        gym.check_name(name)  # one line: a malformed name, a missing module, an unknown id
+        return "gym"
     for suite_name, names in TASKS.items():
         if name in names:
             return suite_name
@@ -104,7 +109,7 @@ def check_task(name: str) -> str:
     known = [task for group in TASKS.values() for task in group]
     known += [f"{d}_{t}" for d, t in dmc.suite_tasks() if f"{d}_{t}" not in known]
     close = difflib.get_close_matches(name, known, n=3, cutoff=0.5)
-    hint = f"did you mean {', '.join(close)}? " if close else ""
+    hint = f"did you mean {', '.join(close)}? " if close else gym.hint(name)
     raise ValueError(f"unknown task {name!r}; {hint}run `python train.py --list-tasks` "
                      "for the full list")
 
@@ -145,6 +150,8 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
     if distraction is not None and suite_name != "distracting":
         raise ValueError(f"distraction settings apply to the Distracting Control Suite's "
                          f"{distracting.PREFIX}<task> tasks only, not {task!r}")
+    if suite_name == "gym":
+        return gym.make(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat, fast_render=fast_render)
     if suite_name == "synthetic":
         synthetic = SyntheticDotDiscrete if task == "synthetic_dot_discrete" else SyntheticDot
         return synthetic(seed=seed, obs=obs, size=size, action_repeat=action_repeat)
@@ -160,7 +167,6 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
                             fast_render=fast_render)
     return DMCEnv(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat,
                   fast_render=fast_render, distraction=distraction)
-
 
 
 class VectorEnv(vector_env.VectorEnv):

@@ -19,7 +19,7 @@ def env_setup_errors():
     packages or MUJOCO_GL a missing rendering backend needs, in one line) becomes a ConfigError."""
     try:
         yield
-    except (RuntimeError, ImportError, OSError) as exc:
+    except (ValueError, RuntimeError, ImportError, OSError) as exc:
         raise ConfigError((str(exc).strip().splitlines() or [type(exc).__name__])[0]) from None
 
 

@@ -1,6 +1,7 @@
 r"""Tests of suites/gym.py: gymnasium envs as ``gym:[<module>:]<EnvId>`` tasks, against gymnasium
 itself and hand-computed values; docs/own_env.md's example env run from the page's code block."""
 
+import json
 import math
 import os
 import re
@@ -298,18 +299,6 @@ def test_the_pages_example_env_runs(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------ through envs.py
-def envs_knows_gym() -> bool:
-    """Whether envs.py dispatches gym: names yet (this guard goes once it does)."""
-    try:
-        return envs.check_task("gym:CartPole-v1") == "gym"
-    except ValueError:
-        return False
-
-
-ENVS_WIRED = pytest.mark.skipif(not envs_knows_gym(), reason="envs.py does not dispatch gym: names yet")
-
-
-@ENVS_WIRED
 def test_through_envs_vector_env_and_train(tmp_path):
     import train
 
@@ -324,7 +313,21 @@ def test_through_envs_vector_env_and_train(tmp_path):
         assert vector.step(np.eye(2, dtype=np.float32))["reward"].tolist() == [1.0, 1.0]
     finally:
         vector.close()
-    code = train.cli(["--task", "gym:CartPole-v1", "--recipe", "smoke", "--obs", "state", "--steps", "300",
-                      "--eval-every", "300", "--logdir", str(tmp_path / "run")])
-    assert code == 0
-    assert "eval/return" in (tmp_path / "run" / "metrics.jsonl").read_text()
+    flags = ["--task", "gym:CartPole-v1", "--recipe", "smoke", "--obs", "state", "--eval-every", "300",
+             "--logdir", str(tmp_path / "run")]
+    assert train.cli([*flags, "--steps", "300"]) == 0
+    assert (tmp_path / "run" / "checkpoint.pt").is_file()
+    # The same command with more frames resumes from the checkpoint, as for every suite.
+    assert train.cli([*flags, "--steps", "600"]) == 0
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    evaluated = [record["step"] for record in records if "eval/return" in record]
+    assert evaluated[0] == 0 and evaluated[-1] >= 600 and len(evaluated) == 3, evaluated
+
+
+def test_a_space_the_adapter_cannot_take_stops_the_run_in_one_line(tmp_path, capsys):
+    import train
+
+    code = train.cli(["--task", "gym:Blackjack-v1", "--recipe", "smoke", "--obs", "state",
+                      "--logdir", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err[-1].startswith("error: ") and "Tuple" in err[-1], err

@@ -1,4 +1,4 @@
-r"""Tests of infra/vector_env.py: env i of a VectorEnv is make_env(task, seed + i), with
+r"""Tests of suites/vector_env.py: env i of a VectorEnv is make_env(task, seed + i), with
 Dreamer's reset-on-next-step semantics."""
 
 import numpy as np
