@@ -198,5 +198,10 @@ def env_kwargs(cfg, evaluation: tuple | None = None) -> dict:
 def check_config(cfg) -> None:
     """ValueError (one line) when a run's ``config.Config`` cannot work for its task: an unknown
     task name, or Distracting Control Suite settings that cannot work (its extra missing, a
-    background without videos; ``suites.distracting.check_config``)."""
-    distracting.check_config(cfg, check_task(cfg.task))
+    background without videos; ``suites.distracting.check_config``); ImportError (one line naming
+    the install) when the task's suite is an optional extra that is not installed."""
+    suite_name = check_task(cfg.task)
+    extra = {"atari": atari, "crafter": crafter, "memorymaze": memory_maze}.get(suite_name)
+    if extra is not None and extra.missing_extra():
+        raise ImportError(extra.missing_extra())
+    distracting.check_config(cfg, suite_name)

@@ -23,6 +23,8 @@ import dataclasses
 import hashlib
 import json
 
+from infra.dashboards import missing_wandb
+
 
 class ConfigError(ValueError):
     """A bad command line or config; printed as one line, without a traceback."""
@@ -119,7 +121,7 @@ def _add_flag(group, item, from_preset: bool) -> None:
 # runs. Changing them resumes the same run folder; every other setting is part of its identity.
 NOT_IDENTITY = ("steps", "logdir", "device", "eval_every", "eval_episodes", "log_every", "video_every",
                 "video_size", "dry_run", "max_skips", "threads", "fast", "compile", "amp", "replay_on_device",
-                "keep_freed_memory")
+                "keep_freed_memory", "wandb")
 
 
 def default_logdir(cfg, recipes: dict, presets: dict, protocols=None) -> str:
@@ -143,7 +145,7 @@ def default_logdir(cfg, recipes: dict, presets: dict, protocols=None) -> str:
                if item.name not in (*NOT_IDENTITY, *named) and getattr(cfg, item.name) != getattr(baseline, item.name)}
     if changed:
         name += "-" + hashlib.sha1(json.dumps(changed, sort_keys=True).encode()).hexdigest()[:8]
-    return f"runs/{cfg.task}/{name}"
+    return f"runs/{cfg.task.replace(':', '_').replace('/', '_')}/{name}"  # gym:ALE/Pong-v5: one folder
 
 
 def check_positive(cfg, names) -> None:
@@ -180,8 +182,10 @@ def check_config(cfg, model_fields, check_task=None) -> None:
         raise ConfigError("--replay-capacity must hold at least batch_length + 1 steps per env")
     if cfg.rep_loss == "dreamerpro" and cfg.obs != "pixels":
         raise ConfigError("--rep-loss dreamerpro augments images: use it with --obs pixels")
+    if getattr(cfg, "wandb", "") and missing_wandb():
+        raise ConfigError(missing_wandb())
     if check_task is not None:
         try:
             check_task(cfg)  # the task's name and its suite's settings (docs/benchmarks.md)
-        except ValueError as exc:
+        except (ValueError, ImportError) as exc:  # ImportError: the suite's extra is not installed
             raise ConfigError(str(exc)) from None

@@ -1,37 +1,40 @@
-r"""What a run writes as it goes: metrics.jsonl, TensorBoard (when installed), a progress bar.
+r"""What a run writes as it goes: metrics.jsonl, the dashboards (TensorBoard, optionally W&B), a progress bar.
 
 ``metrics.jsonl`` has one JSON object a line, ``{"step": <frames>, <name>: <value>, ...}`` with
 namespaced names (``eval/return``, ``train/loss/r2``, ...). The console shows a tqdm bar with
 the frames (whole numbers), frames/s, the update count, the ETA and the last evaluation. The time
 an evaluation takes is left out of the bar's rate (``tqdm.unpause`` after each one), so the ETA
 after the frame-0 evaluation counts the frames of training, not the minutes of evaluating.
+Every record also goes to the dashboards of ``infra/dashboards.py`` (same names, same steps):
+``tensorboard --logdir runs`` shows every run.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+
+import numpy as np
 from pathlib import Path
 
 from tqdm import tqdm
 
 from infra.checkpoint import CheckpointError
+from infra.dashboards import open_dashboards
 
 
 class Logger:
-    """metrics.jsonl (+ TensorBoard when installed) and the progress bar.
+    """metrics.jsonl, the dashboards and the progress bar.
 
     A resumed run passes ``start`` (the checkpoint's frame): the bar's rate counts from there, and
-    TensorBoard drops the events after it that the interrupted run had written.
+    TensorBoard drops the events after it that the interrupted run had written. ``wandb_project``
+    (``--wandb``) adds a W&B run with ``config`` as its settings.
     """
 
-    def __init__(self, logdir: Path, total: int, start: int = 0):
+    def __init__(self, logdir: Path, total: int, start: int = 0, wandb_project: str = "",
+                 config: dict | None = None):
         self.path = Path(logdir) / "metrics.jsonl"
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-            self.writer = SummaryWriter(str(logdir), purge_step=start + 1 if start else None)
-        except Exception:  # tensorboard is optional
-            self.writer = None
+        self.dashboards = open_dashboards(Path(logdir), start, wandb_project, config)
         # Redrawn at most once a second on a terminal, once a minute in a log file.
         self.bar = tqdm(total=total, initial=start, unit="frame", dynamic_ncols=True, file=sys.stderr,
                         mininterval=1.0 if sys.stderr.isatty() else 60.0, smoothing=0.05,
@@ -48,24 +51,19 @@ class Logger:
         except OSError as exc:
             raise CheckpointError(f"could not append to {self.path}: {exc.strerror or exc}; the checkpoints are "
                                   "intact: free some space and run the same command again to resume") from None
-        if self.writer is not None:
-            for name, value in metrics.items():
-                self.writer.add_scalar(name, value, step)
-            self.writer.flush()
+        for dashboard in self.dashboards:
+            dashboard.scalars(step, metrics)
         if "eval/return" in metrics:
             self.bar.set_postfix_str(f"eval {metrics['eval/return']:.1f}", refresh=False)
             self.bar.unpause()  # the evaluation's minutes do not count in the frame rate
 
     def video(self, name: str, frames, step: int, fps: int = 25) -> None:
-        """Add a (T, H, W, 3) uint8 video to TensorBoard when it is installed (with moviepy)."""
-        if self.writer is None:
-            return
-        import torch
-        try:
-            self.writer.add_video(name, torch.as_tensor(frames).permute(0, 3, 1, 2)[None], step, fps=fps)
-            self.writer.flush()
-        except Exception:  # add_video needs moviepy; the video file in the run folder is the record
-            pass
+        """Add a (T, H, W, 3) uint8 video to the dashboards as a preview: an animated GIF of every
+        other frame at half the height and width (about 2 MB and 1 s for a 500-step DMC episode
+        beside its 256-pixel render); the video file in the run folder is the record."""
+        preview = np.ascontiguousarray(np.asarray(frames)[::2, ::2, ::2])
+        for dashboard in self.dashboards:
+            dashboard.video(name, preview, step, max(1, fps // 2))
 
     def progress(self, step: int, updates: int) -> None:
         """Move the bar to frame ``step`` (at most its total: tqdm drops the total, which the bar's
@@ -77,5 +75,5 @@ class Logger:
 
     def close(self) -> None:
         self.bar.close()
-        if self.writer is not None:
-            self.writer.close()
+        for dashboard in self.dashboards:
+            dashboard.close()
