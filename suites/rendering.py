@@ -5,6 +5,8 @@ MuJoCo (and dm_control, and gymnasium's MuJoCo renderer) load the OpenGL backend
 ``select_backend()`` does so, once per process and for the worker processes started after it:
 
 * a ``MUJOCO_GL`` the user set is kept as is;
+* on macOS and Windows nothing is set: the libraries' own defaults (MuJoCo's is CGL on macOS and
+  GLFW on Windows, dm_control's GLFW on both) need no display server; what follows is Linux's;
 * with a display (``DISPLAY`` / ``WAYLAND_DISPLAY``), MuJoCo's own default (GLFW) is kept;
 * otherwise EGL when a headless EGL display initialises, else OSMesa when its library loads;
 * when neither works, ``MUJOCO_GL=disable``: state-based tasks still run, and the first render
@@ -26,6 +28,7 @@ import atexit
 import ctypes
 import ctypes.util
 import os
+import sys
 import weakref
 
 GL_PACKAGES = {
@@ -94,6 +97,12 @@ def osmesa_works() -> bool:
     return hasattr(lib, "OSMesaCreateContextExt")
 
 
+def picks_backend() -> bool:
+    """Whether ``select_backend`` chooses a backend here: on Linux only (macOS and Windows keep
+    MuJoCo's default, which the Linux packages and hints below do not apply to)."""
+    return sys.platform.startswith("linux")
+
+
 def select_backend() -> str:
     """Set ``MUJOCO_GL`` for this process and its children (see the module docstring).
 
@@ -103,6 +112,8 @@ def select_backend() -> str:
     """
     if os.environ.get("MUJOCO_GL"):
         return os.environ["MUJOCO_GL"]
+    if not picks_backend():
+        return ""
     if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
         return ""
     if egl_works():
@@ -123,6 +134,9 @@ def check_renderer() -> None:
     rendering is disabled, or when ``MUJOCO_GL=egl`` but no EGL display initialises (checked
     here because MuJoCo's renderer, failing half-built, prints tracebacks when collected)."""
     backend = os.environ.get("MUJOCO_GL", "").lower()
+    if backend in _DISABLED and not picks_backend():
+        raise RuntimeError(f"MuJoCo rendering is disabled (MUJOCO_GL={os.environ['MUJOCO_GL']}): unset "
+                           "MUJOCO_GL for MuJoCo's default renderer, or use --obs state")
     if backend in _DISABLED:
         raise RuntimeError(
             "MuJoCo rendering is disabled (MUJOCO_GL=disable: no headless OpenGL backend "
@@ -139,6 +153,10 @@ def render_error(exc: BaseException) -> RuntimeError:
     backend = os.environ.get("MUJOCO_GL", "")
     hint = GL_PACKAGES.get(backend, f"{GL_PACKAGES['egl']} (MUJOCO_GL=egl)")
     first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    if not picks_backend():  # no apt-get here
+        return RuntimeError(
+            f"MuJoCo rendering with MUJOCO_GL={backend!r} failed ({first_line}); MuJoCo's default renderer "
+            "(MUJOCO_GL unset) needs a working OpenGL driver, or use --obs state")
     return RuntimeError(
         f"MuJoCo rendering with MUJOCO_GL={backend!r} failed ({first_line}); install the "
         f"OpenGL libraries: `{hint}`")
