@@ -80,7 +80,8 @@ class Config:
     seed: int = field(0, "random seed; env i gets seed + i")
     logdir: str = field("", "run folder (default: runs/<task>/<obs>-<rep loss>-<size>-seed<seed>…, one per run: "
                         "the same command resumes; docs/runs.md)")
-    device: str = field("auto", "auto, cpu, cuda or cuda:N")
+    device: str = field("auto", "auto (CUDA when a GPU is visible, else cpu; never mps), cpu, cuda, cuda:N or mps "
+                        "(Apple GPUs: written and tested by simulation only, docs/runs.md)")
     envs: int = field(16, "parallel training environments (separate processes)")
     eval_every: int = field(10_000, "frames between evaluations (also at frame 0)")
     eval_episodes: int = field(10, "greedy episodes per evaluation")
@@ -167,8 +168,9 @@ class Config:
     compile: bool | None = field(None, "torch.compile the model (default: on for CUDA)")
     amp: bool | None = field(None, "bf16 autocast for the update (default: on for CUDA and for CPUs with bf16 "
                              "matrix units, AMX or AVX512-BF16; off otherwise, where it is slower)")
-    replay_on_device: bool = field(True, "keep the replay on the training device (GPU memory on CUDA); "
-                                   "--no-replay-on-device keeps it in host memory and copies each batch")
+    replay_on_device: bool | None = field(None, "keep the replay on the training device (default: on CUDA, in "
+                                          "GPU memory; in host memory elsewhere, mps included); "
+                                          "--no-replay-on-device keeps it in host memory and copies each batch")
     keep_freed_memory: bool = field(True, "CPU: glibc keeps freed buffers for the next update (~1.3x faster updates here)")
     fast_render: bool = field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     video_every: int = field(10, "write a video of one eval episode every N evaluations (0: never)")

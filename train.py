@@ -32,7 +32,7 @@ from agent import Agent
 from config import MODEL_FIELDS, RECIPES, RESUME_MUST_MATCH, SIZES, SUITE_SETTINGS, Config  # noqa: F401
 from infra import checkpoint, cli as run_cli
 from infra.cli import ConfigError, default_logdir
-from infra.device import bf16_is_fast, resolve_device, seed_everything
+from infra.device import bf16_is_fast, compile_by_default, resolve_device, seed_everything
 from infra.dry_run import dry_run
 from infra.memory import keep_freed_memory
 from infra.run import NonFiniteUpdates, Run, Stopped
@@ -60,7 +60,7 @@ def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.dev
                   loss_scales=scales, transform=baselines.batch_transform(cfg)).to(device)
     if cfg.fast:  # the exact speed rewrites, on this agent's modules and optimiser only (fast/)
         fast.apply(agent)  # before compile_agent: dynamo traces the forms in place
-    if cfg.compile if cfg.compile is not None else device.type == "cuda":
+    if cfg.compile if cfg.compile is not None else compile_by_default(device):
         from infra.compile import compile_agent
         compile_agent(agent)
     return agent

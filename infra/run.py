@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from infra import checkpoint
-from infra.device import resolve_device, to_device
+from infra.device import replay_device as choose_replay_device, resolve_device, to_device
 from infra.files import atomic_write
 from infra.lock import LogdirLock
 from infra.logger import Logger
@@ -146,7 +146,7 @@ class Run:
         self.agent = self.build_agent(cfg, envs_.obs_space, envs_.action_dim, self.device, envs_.discrete)
         report_model(cfg, self.agent)
         spec = replay_spec(envs_.obs_space, envs_.action_dim, cfg.stoch, cfg.classes, cfg.deter)
-        replay_device = self.device if cfg.replay_on_device else torch.device("cpu")
+        replay_device = choose_replay_device(self.device, cfg.replay_on_device)
         check_replay_memory(cfg, spec, replay_device)
         self.replay = PersistentReplay(cfg.replay_capacity, cfg.envs, spec, device=replay_device,
                                        seed=cfg.seed, directory=self.logdir / "replay")
