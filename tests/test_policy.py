@@ -1,6 +1,9 @@
 """tools/policy.py: a tiny real run's checkpoint as a greedy policy in a plain loop, against the
 agent's own batched acting written out by hand; bad input in one line."""
 
+import contextlib
+import io
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,7 +46,11 @@ def test_a_loaded_policy_acts_as_the_agent_does_and_resets_per_episode(tmp_path)
         assert actions[0].shape == (policy.action_dim,) and actions[0].dtype == np.float32
         assert np.all(np.abs(np.stack(actions)) <= 1.0)
         torch.manual_seed(0)
-        expected = reference_actions(policy.agent, env, len(actions))
+        same_env = policy.make_env(seed=3)  # the same episode again
+        try:
+            expected = reference_actions(policy.agent, same_env, len(actions))
+        finally:
+            same_env.close()
         assert len(expected) == len(actions)
         np.testing.assert_array_equal(np.stack(actions), np.stack(expected))
         # A new episode (is_first) starts from the zero latent: the same first action as a fresh start.
@@ -55,6 +62,15 @@ def test_a_loaded_policy_acts_as_the_agent_does_and_resets_per_episode(tmp_path)
         assert np.array_equal(first_again, policy.act(obs))
     finally:
         env.close()
+    # The snippet of docs/tools.md, as printed there, on this run.
+    page = (ROOT / "docs" / "tools.md").read_text()
+    snippet = re.search(r"## A trained policy in another program.*?```python\n(.*?)```", page, re.S).group(1)
+    snippet = snippet.replace('"runs/walker_stand/pixels-r2-small-seed0-cpu"', repr(str(run)))
+    assert str(run) in snippet and "env.close()" not in snippet
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        exec(compile(snippet, "docs/tools.md", "exec"), {})
+    assert re.fullmatch(r"return -?\d+\.\d\n", printed.getvalue()), printed.getvalue()
 
 
 def test_bad_input_is_one_line(tmp_path):
