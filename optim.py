@@ -25,6 +25,13 @@ class LaProp(torch.optim.Optimizer):
     With a constant η this is θ ← θ − η m̄_t / (1 − β₁ᵗ), m̄ the momentum of the normalised
     gradients; unlike Adam the normalisation happens before the momentum. No weight decay.
     State per tensor: ``step`` t, ``lr_sum`` L_t, ``exp_avg`` m_t, ``exp_avg_sq`` v_t.
+
+    t and L_t live on the device, as 0-dim float64 tensors (exact for the counts, and L_t is the
+    float64 of the plain arithmetic): the tensors that were always stepped together hold the same
+    pair (a cohort), so one computation serves them all. ``state_dict`` gives them as python
+    numbers (``int``, ``float``) and ``load_state_dict`` takes them so, as the checkpoints have
+    always held them. ``step(lr=, finite=)`` takes η_t and a NaN guard as device tensors, so the
+    update never waits on the host (agent.py).
     """
 
     def __init__(self, params, lr: float = 4e-5, betas=(0.9, 0.999), eps: float = 1e-20):
@@ -33,31 +40,122 @@ class LaProp(torch.optim.Optimizer):
         super().__init__(params, dict(lr=lr, betas=tuple(betas), eps=eps))
 
     @torch.no_grad()
-    def step(self, closure=None):
+    def step(self, closure=None, *, lr=None, finite=None):
+        """One LaProp step of every tensor with a gradient.
+
+        Args:
+            lr: η_t of this step, a number or a 0-dim tensor (default: each group's ``lr``).
+            finite: None, or a 0-dim bool tensor; where it is False the step leaves the weights
+                and the whole state (t, L_t, m, v) as they were, decided on the device.
+        """
         loss = None
         if closure is not None:
             with torch.enable_grad():
                 loss = closure()
         for group in self.param_groups:
             beta1, beta2 = group["betas"]
-            lr, eps = group["lr"], group["eps"]
-            for param in group["params"]:
-                if param.grad is None:
-                    continue
-                grad, state = param.grad, self.state[param]
-                if not state:
-                    state["step"] = 0
-                    state["lr_sum"] = 0.0  # L_0
-                    state["exp_avg"] = torch.zeros_like(param)  # m_0
-                    state["exp_avg_sq"] = torch.zeros_like(param)  # v_0
-                state["step"] += 1
-                step, exp_avg, exp_avg_sq = state["step"], state["exp_avg"], state["exp_avg_sq"]
-                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)  # v_t
-                normed = grad / ((exp_avg_sq / (1 - beta2 ** step)).sqrt() + eps)  # n_t
-                exp_avg.mul_(beta1).add_(normed, alpha=(1 - beta1) * lr)  # m_t
-                state["lr_sum"] = beta1 * state["lr_sum"] + (1 - beta1) * lr  # L_t
-                param.add_(exp_avg, alpha=-lr / state["lr_sum"])  # θ ← θ − (η_t / L_t) m_t
+            eta, eps = group["lr"] if lr is None else lr, group["eps"]
+            for counters, params in self.cohorts(group):
+                bias, rate, size = advance_counters(*counters, eta, beta1, beta2, finite)
+                for param in params:
+                    grad, state = param.grad, self.state[param]
+                    exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
+                    new_sq = torch.addcmul(exp_avg_sq * beta2, grad, grad, value=1 - beta2)  # v_t
+                    normed = grad / ((new_sq / bias).sqrt() + eps)  # n_t
+                    new_avg = torch.addcmul(exp_avg * beta1, normed, rate)  # m_t, rate = (1 − β₁) η_t
+                    new_param = torch.addcmul(param, new_avg, size)  # θ − (η_t / L_t) m_t
+                    keep_where_(finite, (exp_avg_sq, exp_avg, param), (new_sq, new_avg, new_param))
         return loss
+
+    def cohorts(self, group: dict) -> list[tuple[tuple, list]]:
+        """The group's tensors with a gradient, by the (t, L_t) pair they share: [(pair, tensors)].
+
+        A tensor without state gets zero moments and the fresh pair (t = 0, L_0 = 0) of its
+        device; a pair whose tensors part (some have no gradient at this step) is copied for the
+        ones that step, so that each pair keeps counting for exactly the tensors holding it.
+        """
+        stepping = [param for param in group["params"] if param.grad is not None]
+        fresh = {}
+        for param in stepping:
+            state = self.state[param]
+            if not state:
+                if param.device not in fresh:
+                    fresh[param.device] = (torch.zeros((), dtype=torch.float64, device=param.device),
+                                           torch.zeros((), dtype=torch.float64, device=param.device))
+                state["step"], state["lr_sum"] = fresh[param.device]  # t = 0, L_0 = 0
+                state["exp_avg"] = torch.zeros_like(param)  # m_0
+                state["exp_avg_sq"] = torch.zeros_like(param)  # v_0
+        held = {}
+        for param in group["params"]:
+            if self.state.get(param):
+                held.setdefault(id(self.state[param]["step"]), []).append(param)
+        parting = {key for key, params in held.items() if any(p.grad is None for p in params)}
+        cohorts, copies = {}, {}
+        for param in stepping:
+            state = self.state[param]
+            key = id(state["step"])
+            if key in parting:  # some of the pair's tensors step, the others not: the ones that step copy it
+                if key not in copies:
+                    copies[key] = (state["step"].clone(), state["lr_sum"].clone())
+                state["step"], state["lr_sum"] = copies[key]
+            pair = (state["step"], state["lr_sum"])
+            cohorts.setdefault(id(pair[0]), (pair, []))[1].append(param)
+        return list(cohorts.values())
+
+    def state_dict(self) -> dict:
+        """The state with t and L_t as python numbers (one read from the device per tensor)."""
+        saved = super().state_dict()
+        saved["state"] = {index: {**state, "step": int(state["step"]), "lr_sum": float(state["lr_sum"])}
+                          if "step" in state else state for index, state in saved["state"].items()}
+        return saved
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Load a state dict (t and L_t numbers or tensors); the tensors with equal t and L_t on
+        one device share one pair again."""
+        super().load_state_dict(state_dict)
+        for group in self.param_groups:
+            pairs = {}
+            for param in group["params"]:
+                state = self.state.get(param)
+                if state and "step" in state:
+                    key = (param.device, int(state["step"]), float(state["lr_sum"]))
+                    if key not in pairs:
+                        pairs[key] = tuple(torch.tensor(value, dtype=torch.float64, device=param.device)
+                                           for value in key[1:])
+                    state["step"], state["lr_sum"] = pairs[key]
+
+
+@torch.no_grad()
+def advance_counters(step: torch.Tensor, lr_sum: torch.Tensor, lr, beta1: float, beta2: float, finite=None):
+    r"""A cohort's counters and scalars of one LaProp step (``LaProp``'s equations):
+
+        t ← t + 1,   L_t = β₁ L_{t−1} + (1 − β₁) η_t
+
+    in place on the 0-dim float64 ``step`` and ``lr_sum`` (kept as they were where ``finite`` is
+    False), in the float64 operations of the plain scalar arithmetic, term for term.
+
+    Returns:
+        (1 − β₂ᵗ, (1 − β₁) η_t, −η_t / L_t), 0-dim float64 tensors: the bias correction of v_t,
+        the rate of n_t in m_t and the step size on m_t (a float32 weight takes them as float32,
+        as it takes the python numbers of the plain arithmetic).
+    """
+    if not torch.is_tensor(lr):  # a python η: its tensor, filled on the device (no copy from the host)
+        lr = torch.full_like(lr_sum, lr)
+    t = step + 1
+    new_lr_sum = lr_sum * beta1 + lr * (1 - beta1)  # L_t
+    keep_where_(finite, (step, lr_sum), (t, new_lr_sum))
+    return 1 - beta2 ** t, lr * (1 - beta1), -lr / new_lr_sum  # (-η) / L_t: a true division, as in float64
+
+
+@torch.no_grad()
+def keep_where_(finite, tensors, new) -> None:
+    """``tensors`` ← ``new`` where ``finite`` (a 0-dim bool tensor) is True, else as they were, on
+    the device (no host synchronisation); ``finite`` None: always."""
+    for tensor, value in zip(tensors, new, strict=True):
+        if finite is None:
+            tensor.copy_(value)
+        else:
+            torch.where(finite, value, tensor, out=tensor)
 
 
 def warmup_lr(update: int, lr: float = 4e-5, warmup: int = 1000) -> float:

@@ -1,20 +1,34 @@
 r"""LaProp's step with multi-tensor (``torch._foreach_*``) ops: the fast form of ``optim.LaProp.step``.
 
 The plain form (optim.py) updates one tensor at a time, a few small ops per tensor and step.
-This form groups the tensors that share a step count, and with it the bias corrections and
-L_t (normally all of them), and updates each group with a few fused multi-tensor ops. The
+This form updates each cohort (the tensors sharing one (t, L_t) pair, normally all of them)
+with a few multi-tensor ops, from the same 0-dim scalars (``optim.advance_counters``). The
 arithmetic is the same operation for operation, so the results are the same (bit for bit on
 a CPU), and so is the state (``step``, ``lr_sum``, ``exp_avg``, ``exp_avg_sq`` per tensor): a
 checkpoint written by either form loads into the other.
+
+A per-cohort scalar that is a device tensor (η_t inside m_t, η_t / L_t) enters as a
+multiply-add with a 0-dim tensor, one tensor at a time, on a CPU, where torch's multi-tensor
+ops run one tensor at a time anyway (the rounding of the plain form's multiply-add); on a GPU
+as one fused multiply and one fused add over the cohort.
 """
 
 from __future__ import annotations
 
 import torch
 
+from optim import advance_counters, keep_where_
+
+
+def _add_scaled_(tensors: list, others: list, scalar: torch.Tensor, on_cpu: bool) -> list:
+    """tensors + scalar · others (``scalar`` a 0-dim tensor), out of place."""
+    if on_cpu:
+        return [torch.addcmul(tensor, other, scalar) for tensor, other in zip(tensors, others)]
+    return torch._foreach_add(tensors, torch._foreach_mul(others, scalar))
+
 
 @torch.no_grad()
-def foreach_step(self, closure=None):
+def foreach_step(self, closure=None, *, lr=None, finite=None):
     r"""One LaProp step for every parameter with a gradient (the equations in ``optim.LaProp``)."""
     loss = None
     if closure is not None:
@@ -22,33 +36,22 @@ def foreach_step(self, closure=None):
             loss = closure()
     for group in self.param_groups:
         beta1, beta2 = group["betas"]
-        lr, eps = group["lr"], group["eps"]
-        cohorts: dict[tuple, list] = {}  # (t, L_t) → the tensors at that step
-        for param in group["params"]:
-            if param.grad is None:
-                continue
-            state = self.state[param]
-            if not state:
-                state["step"] = 0
-                state["lr_sum"] = 0.0
-                state["exp_avg"] = torch.zeros_like(param)
-                state["exp_avg_sq"] = torch.zeros_like(param)
-            state["step"] += 1
-            state["lr_sum"] = beta1 * state["lr_sum"] + (1 - beta1) * lr  # L_t
-            cohorts.setdefault((state["step"], state["lr_sum"]), []).append(param)
-        for (step, lr_sum), params in cohorts.items():
+        eta, eps = group["lr"] if lr is None else lr, group["eps"]
+        for counters, params in self.cohorts(group):
+            bias, rate, size = advance_counters(*counters, eta, beta1, beta2, finite)
+            on_cpu = params[0].device.type == "cpu"
             grads = [p.grad for p in params]
             exp_avgs = [self.state[p]["exp_avg"] for p in params]
             exp_avg_sqs = [self.state[p]["exp_avg_sq"] for p in params]
-            torch._foreach_mul_(exp_avg_sqs, beta2)
-            torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)  # v_t
-            denom = torch._foreach_div(exp_avg_sqs, 1 - beta2 ** step)
+            new_sqs = torch._foreach_mul(exp_avg_sqs, beta2)
+            torch._foreach_addcmul_(new_sqs, grads, grads, value=1 - beta2)  # v_t
+            denom = torch._foreach_div(new_sqs, bias)
             torch._foreach_sqrt_(denom)
             torch._foreach_add_(denom, eps)
             normed = torch._foreach_div(grads, denom)  # n_t
-            torch._foreach_mul_(exp_avgs, beta1)
-            torch._foreach_add_(exp_avgs, normed, alpha=(1 - beta1) * lr)  # m_t
-            torch._foreach_add_(params, exp_avgs, alpha=-lr / lr_sum)  # θ ← θ − (η_t / L_t) m_t
+            new_avgs = _add_scaled_(torch._foreach_mul(exp_avgs, beta1), normed, rate, on_cpu)  # m_t
+            new_params = _add_scaled_(params, new_avgs, size, on_cpu)  # θ − (η_t / L_t) m_t
+            keep_where_(finite, [*exp_avg_sqs, *exp_avgs, *params], [*new_sqs, *new_avgs, *new_params])
     return loss
 
 
