@@ -123,9 +123,11 @@ def test_the_lock_module_imports_no_fcntl():
 # ------------------------------------------------------------------------------ rendering
 @pytest.fixture
 def headless(monkeypatch):
-    """No MUJOCO_GL, no display; the probes fail the test unless a test replaces them."""
+    """No MUJOCO_GL, no display (and what a test sets is undone: setenv first, as delenv of an unset
+    name records nothing); the probes fail the test unless a test replaces them."""
     for name in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY"):
-        monkeypatch.delenv(name, raising=False)
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     monkeypatch.setattr(rendering, "egl_works", lambda: pytest.fail("EGL probed off Linux"))
     monkeypatch.setattr(rendering, "osmesa_works", lambda: pytest.fail("OSMesa probed off Linux"))
 
