@@ -7,7 +7,8 @@ One update, in the official order:
     3. imagine H = 15 steps from every sg(posterior); λ-returns; return scale S
     4. actor, critic and replay-value losses
     5. L = Σ_i scale_i · L_i, one backward pass through everything
-    6. AGC (0.3, per tensor), LaProp step with the warm-up learning rate
+    6. AGC (0.3, per tensor), LaProp step with the warm-up learning rate; a NaN/Inf loss or
+       gradient skips the step (decided on the device: the update never waits on the host)
     7. the fresh posteriors are returned for the replay write-back
 
     L = 1.0 L_dyn + 0.1 L_rep + 0.05 L_R2 + 1.0 L_rew + 1.0 L_con + 1.0 L_π + 1.0 L_V + 0.3 L_repval
@@ -33,13 +34,39 @@ from typing import Callable
 
 from behavior import ActorCritic
 from networks import count_parameters
-from optim import LaProp, clip_grad_agc_, warmup_lr
+from optim import LaProp, clip_grad_agc_, keep_where_, warmup_lr
 from world_model import WorldModel
 
 # The scale of every loss term (paper §3); the names must equal those the losses return.
 # A baseline's term (paper §4) replaces "r2" with its own losses and scales.
 LOSS_SCALES = {"dyn": 1.0, "rep": 0.1, "r2": 0.05, "reward": 1.0, "cont": 1.0,
                "policy": 1.0, "value": 1.0, "repval": 0.3}
+
+
+class UpdateResult:
+    r"""What one ``Agent.update`` gives back, all of it on the device.
+
+    finite: 0-dim bool tensor, False where the update was skipped (a NaN/Inf loss or gradient).
+    values: the metrics, name → 0-dim tensor (the losses, their parts, the gradient norm).
+    lr: 0-dim float64, η of the last applied LaProp step (``opt/lr``).
+    stoch (B, T, S, K), deter (B, T, D): the latents for ``Replay.write_latents``: the fresh
+        posteriors, or for a skipped update the sample's stored ones (writing them changes nothing).
+    """
+
+    def __init__(self, finite: torch.Tensor, values: dict, lr: torch.Tensor, stoch: torch.Tensor,
+                 deter: torch.Tensor):
+        self.finite, self.values, self.lr, self.stoch, self.deter = finite, values, lr, stoch, deter
+
+    def metrics(self) -> dict:
+        """The metrics as python floats (float32 values, as logged), with ``opt/lr`` and
+        ``opt/finite`` (1.0 or 0.0): one copy from the device for all of them."""
+        floats = torch.stack([value.float().reshape(()) for value in self.values.values()]).double()
+        numbers = torch.cat([floats, torch.stack([self.lr.double(), self.finite.double()])]).tolist()
+        return dict(zip([*self.values, "opt/lr", "opt/finite"], numbers))
+
+    def __iter__(self):
+        """``metrics, stoch, deter = agent.update(sample)``, the metrics as floats (one copy)."""
+        return iter((self.metrics(), self.stoch, self.deter))
 
 
 class Agent(nn.Module):
@@ -106,21 +133,24 @@ class Agent(nn.Module):
         return torch.autocast(device.type, dtype=torch.bfloat16)
 
     # ---------------------------------------------------------------------------- update
-    def update(self, sample: dict):
-        r"""One gradient update on a replay sample of B slices of T + 1 steps.
+    def update(self, sample: dict) -> "UpdateResult":
+        r"""One gradient update on a replay sample of B slices of T + 1 steps, queued on the device
+        with no host synchronisation: a non-finite loss or gradient is caught there (``finite``),
+        and the metrics stay there until asked for (``UpdateResult.metrics``).
 
         Args:
             sample: ``Replay.sample`` output; position 0 gives the context latent, positions
                 1 … T the data, and the action fed with o_t is the stored a_{t−1}.
         Returns:
-            metrics: dict of python floats.
-            stoch (B, T, S, K), deter (B, T, D): detached posteriors for ``Replay.write_latents``.
+            an ``UpdateResult``: the flag, the metrics as device tensors and the latents for
+            ``Replay.write_latents``; ``metrics, stoch, deter = agent.update(sample)`` unpacks
+            it with the metrics as python floats.
         """
         device = next(self.parameters()).device
         batch, stoch0, deter0 = self.split_sample(sample)
         term = self.world_model.term  # a baseline's representation term; None: L_R2
 
-        slow_before = self.behavior.update_slow_critic(int(self.updates))  # before the losses (official order)
+        slow_before = self.behavior.update_slow_critic(self.updates)  # before the losses (official order)
         norm_before = [stat.clone() for stat in self.behavior.ret_norm.buffers()]  # for a skipped update
         term_before = term.before_losses(self.world_model) if term is not None else None  # DreamerPro: EMA step
         with self._autocast(device):
@@ -142,32 +172,41 @@ class Agent(nn.Module):
         if term is not None:
             term.after_backward()  # DreamerPro: the prototypes stay put for the first updates
         grad_norms = clip_grad_agc_(self.trained, self.agc, self.agc_pmin)  # (P,) norms before clipping
+        # A NaN/Inf loss or gradient never reaches the weights: the update leaves no trace but the count.
         finite = torch.isfinite(total) & torch.isfinite(grad_norms).all()
-        if bool(finite):
-            for group in self.optimizer.param_groups:
-                group["lr"] = warmup_lr(int(self.updates), self.lr, self.warmup)
-            self.optimizer.step()
-            self.updates += 1
-        else:  # a NaN/Inf loss or gradient never reaches the weights: the update leaves no trace but the count
-            self.behavior.restore_slow_critic(slow_before)
-            for stat, old in zip(self.behavior.ret_norm.buffers(), norm_before):  # the return scale's EMAs
-                stat.copy_(old)
-            if term is not None:
-                term.undo(term_before)
-            self.skipped += 1
+        lr = warmup_lr(self.updates, self.lr, self.warmup)  # on the device, from the completed updates
+        self.optimizer.step(lr=lr, finite=finite)  # weights and LaProp state kept where not finite
+        self._undo_where_skipped(finite, slow_before, norm_before, term_before)
+        last_lr = torch.where(finite, lr, warmup_lr((self.updates - 1).clamp(min=0), self.lr, self.warmup))
+        self.updates += finite
+        self.skipped += ~finite
         self.optimizer.zero_grad(set_to_none=True)
 
         metrics = {f"loss/{name}": value for name, value in losses.items()}
         metrics.update({f"wm/{k}": v for k, v in wm_metrics.items()})
         metrics.update({f"ac/{k}": v for k, v in ac_metrics.items()})
         metrics.update({"loss/total": total, "opt/grad_norm": grad_norms.square().sum().sqrt()})
-        # One device-to-host copy for all of them (a float() each would wait on the GPU ~25 times).
-        values = torch.stack([value.detach().float().reshape(()) for value in metrics.values()]).tolist()
-        metrics = dict(zip(metrics, values))
-        metrics["opt/lr"] = float(self.optimizer.param_groups[0]["lr"])
-        metrics["opt/finite"] = float(bool(finite))
-        # Detached: the replay stores them as constants (the context latents of later slices).
-        return metrics, post["stoch"].detach(), post["deter"].detach()
+        # Detached: the replay stores them as constants (the context latents of later slices); a
+        # skipped update gives the sample's stored ones back, so writing them changes nothing.
+        stoch = torch.where(finite, post["stoch"].detach(), sample["stoch"][:, 1:])
+        deter = torch.where(finite, post["deter"].detach(), sample["deter"][:, 1:])
+        return UpdateResult(finite, {name: value.detach() for name, value in metrics.items()}, last_lr, stoch, deter)
+
+    @torch.no_grad()
+    def _undo_where_skipped(self, finite: torch.Tensor, slow_before, norm_before: list, term_before) -> None:
+        """A skipped update (``finite`` False, on the device) restores the slow critic, the return
+        scale's EMAs and the representation term's state (DreamerPro's EMA step)."""
+        skipped = ~finite
+        if slow_before is not None:
+            keep_where_(skipped, list(self.behavior.slow_critic.parameters()), slow_before)
+        keep_where_(skipped, list(self.behavior.ret_norm.buffers()), norm_before)
+        term = self.world_model.term
+        if term is None:
+            return
+        if hasattr(term, "undo_where"):
+            term.undo_where(term_before, skipped)
+        elif not bool(finite):  # a term without a device form of its undo: the host decides
+            term.undo(term_before)
 
     def split_sample(self, sample: dict):
         r"""A replay sample of T + 1 steps → the T training steps, with a_{t−1} beside o_t, and the

@@ -111,7 +111,7 @@ class ReturnNormalizer(nn.Module):
 
     def __init__(self, decay: float = 0.99, low: float = 0.05, high: float = 0.95):
         super().__init__()
-        self.decay, self.quantiles = decay, (low, high)
+        self.decay, self.quantiles, self._quantiles = decay, (low, high), {}
         self.register_buffer("low", torch.zeros(()))
         self.register_buffer("high", torch.zeros(()))
 
@@ -119,7 +119,10 @@ class ReturnNormalizer(nn.Module):
     def update(self, ret: torch.Tensor) -> torch.Tensor:
         """Update the EMAs with a batch of returns (any shape); returns the new scale S."""
         ret = ret.detach().to(self.low.dtype).flatten()  # float32 (float64 in tests)
-        q = torch.quantile(ret, torch.tensor(self.quantiles, device=ret.device, dtype=ret.dtype))
+        key = (ret.device, ret.dtype)  # the percentiles as a tensor, made once per device (no copy per update)
+        if key not in self._quantiles:
+            self._quantiles[key] = torch.tensor(self.quantiles, device=ret.device, dtype=ret.dtype)
+        q = torch.quantile(ret, self._quantiles[key])
         # A non-finite batch (an update the NaN guard will skip) must not poison the EMAs.
         finite = torch.isfinite(q).all()
         self.low.copy_(torch.where(finite, self.low.lerp(q[0], 1 - self.decay), self.low))
@@ -178,13 +181,19 @@ class ActorCritic(nn.Module):
     @torch.no_grad()
     def update_slow_critic(self, updates: int = 0):
         r"""θ' ← f θ + (1 − f) θ' with f = 0.02, before the losses of every ``slow_every``-th update
-        (every update in the paper's runs; ``updates`` counts the completed ones). Returns the slow
-        critic's weights before the step (None if there was none), for ``restore_slow_critic``."""
-        if updates % self.slow_every != 0:
+        (every update in the paper's runs; ``updates`` counts the completed ones: an int, or the
+        agent's 0-dim count on the device, then the step is taken or not there, no host read).
+        Returns the slow critic's weights before the step (None if there was none), for
+        ``restore_slow_critic``."""
+        due = updates % self.slow_every == 0  # a bool, or a 0-dim bool tensor
+        if due is False:
             return None
         before = [slow.clone() for slow in self.slow_critic.parameters()]
         for slow, online in zip(self.slow_critic.parameters(), self.critic.parameters()):
-            slow.lerp_(online, self.slow_fraction)
+            if due is True or self.slow_every == 1:
+                slow.lerp_(online, self.slow_fraction)
+            else:
+                torch.where(due, slow.lerp(online, self.slow_fraction), slow, out=slow)
         return before
 
     @torch.no_grad()

@@ -103,10 +103,18 @@ class LaProp(torch.optim.Optimizer):
         return list(cohorts.values())
 
     def state_dict(self) -> dict:
-        """The state with t and L_t as python numbers (one read from the device per tensor)."""
+        """The state with t and L_t as python numbers (one read from the device per tensor); a
+        tensor still at t = 0 (its only steps were skipped, ``finite``) has none, as before it
+        was first stepped."""
         saved = super().state_dict()
-        saved["state"] = {index: {**state, "step": int(state["step"]), "lr_sum": float(state["lr_sum"])}
-                          if "step" in state else state for index, state in saved["state"].items()}
+        states = {}
+        for index, state in saved["state"].items():
+            if "step" in state:
+                state = {**state, "step": int(state["step"]), "lr_sum": float(state["lr_sum"])}
+                if state["step"] == 0:
+                    continue
+            states[index] = state
+        saved["state"] = states
         return saved
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -158,8 +166,14 @@ def keep_where_(finite, tensors, new) -> None:
             torch.where(finite, value, tensor, out=tensor)
 
 
-def warmup_lr(update: int, lr: float = 4e-5, warmup: int = 1000) -> float:
-    r"""η_k = lr · min(1, (k + 1) / warmup), k = completed updates (the official schedule). No decay after."""
+def warmup_lr(update, lr: float = 4e-5, warmup: int = 1000):
+    r"""η_k = lr · min(1, (k + 1) / warmup), k = completed updates (the official schedule). No decay after.
+
+    ``update`` an int: a float; a 0-dim integer tensor (the agent's count on the device): a 0-dim
+    float64 tensor on its device, the same number (the same float64 operations), no host read.
+    """
+    if torch.is_tensor(update):
+        return ((update + 1).double() / warmup).clamp(max=1.0) * lr
     return lr * min(1.0, (update + 1) / warmup)
 
 

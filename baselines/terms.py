@@ -8,8 +8,9 @@ R2-Dreamer's world model computes L_R2 = redundancy_reduction_loss(P f_t, sg(e_t
   their names and scales (``scales``, in place of "r2" in ``Agent.scales``);
 * its modules (``parameter_groups``), which the world model holds under those names (the
   checkpoint keys ``world_model.<name>.…``) and ``Agent.parameter_counts`` counts under them;
-* its hooks around the update (``before_losses``, ``after_backward``, ``undo``): DreamerPro's EMA
-  step and prototype freezing; nothing for the others.
+* its hooks around the update (``before_losses``, ``after_backward``, ``undo``, and ``undo_where``,
+  the undo decided on the device): DreamerPro's EMA step and prototype freezing; nothing for
+  the others.
 
 ``baselines.representation_term`` picks one from the run's settings. Each class is built by the
 world model once its encoder and RSSM exist: ``Class(obs_space, encoder, rssm, units, depth,
@@ -45,6 +46,13 @@ class Term:
 
     def undo(self, saved) -> None:
         """An update skipped for a non-finite loss or gradient: undo ``before_losses``."""
+
+    def undo_where(self, saved, skipped: torch.Tensor) -> None:
+        """``undo`` where ``skipped`` (a 0-dim bool tensor) is True, decided on the device: the
+        agent calls it after every update. A term with nothing to undo does nothing; one with its
+        own ``undo`` and no device form of it is asked on the host (a read of ``skipped``)."""
+        if type(self).undo is not Term.undo and bool(skipped):
+            self.undo(saved)
 
 
 class DecoderTerm(Term):
@@ -153,3 +161,9 @@ class DreamerProTerm(Term):
 
     def undo(self, saved: list) -> None:
         self.dreamerpro.restore_ema_(saved)
+
+    @torch.no_grad()
+    def undo_where(self, saved: list, skipped: torch.Tensor) -> None:
+        """The EMA step kept, or restored where ``skipped``, on the device (no host read)."""
+        now = self.dreamerpro._moved_by_update()  # what ``update_ema_`` moved, as ``saved`` lists it
+        self.dreamerpro.restore_ema_([torch.where(skipped, old, new) for new, old in zip(now, saved, strict=True)])

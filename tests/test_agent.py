@@ -125,7 +125,9 @@ def test_nan_reward_skips_the_step():
     assert int(agent.skipped) == 1 and int(agent.updates) == 0
     assert metrics["opt/finite"] == 0.0
     assert all(torch.equal(b, p) for b, p in zip(before, agent.trained)), "weights unchanged"
-    assert not agent.optimizer.state or all(not s for s in agent.optimizer.state.values())
+    assert not agent.optimizer.state_dict()["state"], "no optimiser state, as before the first step"
+    assert all(float(s["step"]) == 0 and not s["exp_avg"].any() and not s["exp_avg_sq"].any()
+               for s in agent.optimizer.state.values())  # held on the device at t = 0, m = v = 0
     assert all(p.grad is None for p in agent.trained)
     # a clean batch afterwards trains normally
     agent.update(replay.sample(B, T))
