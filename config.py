@@ -175,6 +175,9 @@ class Config:
     fast_render: bool = field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
     video_every: int = field(10, "write a video of one eval episode every N evaluations (0: never)")
     video_size: int = field(256, "pixels of the larger render beside the agent's view in the videos")
+    wandb: str = field("", "W&B project to mirror the scalars and videos to (pip install -r "
+                       "requirements-wandb.txt; WANDB_MODE=offline needs no account); default: none, "
+                       "TensorBoard and metrics.jsonl only")
     dry_run: bool = field(False, "build everything, render one observation, time two updates on a batch of it, "
                           "exit (fails if a loss is not finite)")
     max_skips: int = field(10, "stop after this many consecutive updates with a non-finite loss or gradient")

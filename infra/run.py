@@ -157,7 +157,8 @@ class Run:
                   "steps); the envs start new episodes", file=sys.stderr)
         self._lock.keep()  # the folder is now the run's, whatever happens next
         checkpoint.prepare(self.logdir, self.config, self.saved, self.replay, self.previous)  # the first write
-        self.logger = Logger(self.logdir, cfg.steps, start=p.step)
+        self.logger = Logger(self.logdir, cfg.steps, start=p.step, wandb_project=getattr(cfg, "wandb", ""),
+                             config=self.config)
         if self.saved:
             checkpoint.set_rng_state(self.saved["rng"])  # last: nothing since the checkpoint has drawn
             self.saved = None  # the weights are in the agent now; the counters and summaries stay
