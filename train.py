@@ -103,9 +103,9 @@ def train(cfg: Config) -> dict:
             if p.step // (cfg.envs * cfg.action_repeat) > cfg.batch_length + 1 and replay.can_sample(cfg.batch_length):
                 for _ in range(updates_due(p, frames_per_update, cfg.pretrain)):
                     sample = replay.sample(cfg.batch_size, cfg.batch_length)
-                    metrics, stoch, deter = agent.update(run.to_device(sample))
-                    if run.updated(metrics, sample):  # False: skipped for a NaN/Inf (counted)
-                        replay.write_latents(sample, stoch, deter)  # fresh context latents
+                    result = agent.update(run.to_device(sample))  # queued on the device, nothing read back
+                    if run.updated(result, sample):  # False: skipped for a NaN/Inf (counted)
+                        replay.write_latents(sample, result.stoch, result.deter)  # fresh context latents
             obs = run.train_envs.step(action.cpu().numpy())
         return run.result
 

@@ -10,7 +10,7 @@ in, never imported: the agent's and the envs' factories (``train.build_agent``,
         run.evaluation_due() / run.evaluated(result)    # at frame 0 and every eval_every; checkpoint
         run.stop_if_signalled()                         # SIGINT/SIGTERM: checkpoint, then Stopped
         run.collected(obs)                              # frames, episodes, training returns
-        run.updated(metrics, sample)                    # skip counting, train-metric records
+        run.updated(result, sample)                     # skip counting, train-metric records
 
 The run folder is locked before anything in it is read, and nothing in it is written before the
 checkpoint, the envs, the model and the replay have all been checked, so bad input leaves an
@@ -259,30 +259,72 @@ class Run:
         self.logger.progress(p.step, int(self.agent.updates))
 
     # --------------------------------------------------------------------------- updates
-    def updated(self, metrics: dict, sample: dict) -> bool:
-        """Book an update: True if it was applied (its latents may go back to the replay), False if
-        the agent skipped it (non-finite loss or gradient; ``max_skips`` in a row stop the run).
-        Writes the train metrics every ``log_every`` frames, with the collapse monitor."""
+    def updated(self, result, sample: dict) -> bool:
+        """Book an update (``agent.UpdateResult``): True if its latents go back to the replay.
+
+        With the replay in host memory the write-back reads the skip flag anyway (no device queue
+        to stall on a CPU; a GPU's latents are copied to the host for it): a skipped update
+        (non-finite loss or gradient) returns False, writes its ``opt/skipped`` record, and
+        ``max_skips`` in a row stop the run there. With the replay on the GPU nothing is read:
+        the latents of a skipped update are the stored ones (True), the consecutive skips are
+        counted on the device and read with the train metrics, which a run of ``max_skips`` (or
+        more) since the last read stops. Writes the train metrics every ``log_every`` frames
+        (the only updates whose metrics are copied to the host), with the collapse monitor.
+        """
         p, agent = self.progress, self.agent
-        finite = bool(metrics["opt/finite"])
-        if finite:
-            p.skips_in_a_row = 0
+        logged, skips = p.step >= p.next_log, {}
+        if self.replay.device.type == "cpu":
+            if not self._booked_on_host(bool(result.finite), sample):
+                return False
         else:
-            p.skips_in_a_row += 1
-            self.logger.write(p.step, {"opt/skipped": int(agent.skipped), "opt/skips_in_a_row": p.skips_in_a_row})
-            if p.skips_in_a_row >= self.cfg.max_skips:
-                raise self.non_finite_stop(sample)
-        if p.step >= p.next_log:
+            in_a_row = self._count_skips_on_device(result.finite, sample, read=logged)
+            if logged:
+                p.skips_in_a_row = in_a_row
+                skips = {"opt/skips_in_a_row": in_a_row} if in_a_row else {}
+        if logged:
+            metrics = result.metrics()  # one copy from the device for all of them
             ranks = agent.latent_ranks(self.to_device(sample))  # the collapse monitor, on this batch
             metrics["wm/feature_rank"] = ranks["feature"]
             if "projection" in ranks:
                 metrics[f"wm/{self.cfg.rep_loss}/effective_rank"] = ranks["projection"]
+            updates, skipped = (int(count) for count in torch.stack([agent.updates, agent.skipped]).tolist())
             self.logger.write(p.step, {f"train/{k}": v for k, v in metrics.items()}
-                              | {"opt/updates": int(agent.updates), "opt/skipped": int(agent.skipped)})
+                              | {"opt/updates": updates, "opt/skipped": skipped} | skips)
             while p.next_log <= p.step:
                 p.next_log += self.cfg.log_every
-        self.logger.progress(p.step, int(agent.updates))  # the bar's update count, current at a stop too
-        return finite
+            self.logger.progress(p.step, updates)  # the bar's update count
+        return True
+
+    def _booked_on_host(self, finite: bool, sample: dict) -> bool:
+        """The skip count of a replay in host memory, as the host knows each update's flag."""
+        p, agent = self.progress, self.agent
+        if finite:
+            p.skips_in_a_row = 0
+            return True
+        p.skips_in_a_row += 1
+        self.logger.write(p.step, {"opt/skipped": int(agent.skipped), "opt/skips_in_a_row": p.skips_in_a_row})
+        self.logger.progress(p.step, int(agent.updates))  # current at a stop too
+        if p.skips_in_a_row >= self.cfg.max_skips:
+            raise self.non_finite_stop(sample)
+        return False
+
+    def _count_skips_on_device(self, finite, sample: dict, read: bool) -> int | None:
+        """Consecutive skips on the device: the run now and the longest since the last read (both
+        start from the checkpoint's count). ``read``: copy them to the host (one transfer), stop
+        the run if the longest reached ``max_skips``, and return the run now."""
+        if getattr(self, "_skip_counts", None) is None:  # (run now, longest since the last read)
+            self._skip_counts = torch.full((2,), self.progress.skips_in_a_row, dtype=torch.int64, device=finite.device)
+        counts = self._skip_counts
+        run = torch.where(finite, 0, counts[0] + 1)
+        counts.copy_(torch.stack([run, torch.maximum(counts[1], run)]))
+        if not read:
+            return None
+        in_a_row, longest = counts.tolist()
+        counts[1] = in_a_row
+        if longest >= self.cfg.max_skips:
+            self.progress.skips_in_a_row = longest
+            raise self.non_finite_stop(sample)
+        return in_a_row
 
     def non_finite_stop(self, sample: dict) -> NonFiniteUpdates:
         """Save the offending batch for inspection and say which checkpoint to resume from: the last
