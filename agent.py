@@ -130,7 +130,8 @@ class Agent(nn.Module):
     def _autocast(self, device: torch.device):
         if not self.amp:
             return contextlib.nullcontext()
-        return torch.autocast(device.type, dtype=torch.bfloat16)
+        capturing = device.type == "cuda" and torch.cuda.is_current_stream_capturing()  # a CUDA graph
+        return torch.autocast(device.type, dtype=torch.bfloat16, cache_enabled=not capturing)  # no cache then
 
     # ---------------------------------------------------------------------------- update
     def update(self, sample: dict) -> "UpdateResult":

@@ -44,3 +44,12 @@ def test_quick_check_runs_every_step_on_the_cpu(tmp_path):
     assert {"r2/fp32/fast", "dreamer/fp32/fast"} <= set(report["bench_eager"]["updates"])
     assert report["compile"]["first_update_s"] > 0 and report["projection"]["total_h"] > 0
     assert "a 1.01M-frame run" in (tmp_path / "summary.txt").read_text()
+    assert report["update_sync"]["skipped"].startswith("no CUDA")
+
+
+def test_the_update_sync_step_says_it_needs_cuda_on_a_cpu():
+    report = gpu_check.update_without_host("debug", "cpu", (4, 16))
+    assert report == {"skipped": "no CUDA: host synchronisations and the CUDA-graph capture need a GPU"}
+    text = gpu_check.summary({"device": {"machine": "x86_64", "device": "cpu", "torch": "2"}, "steps": {},
+                              "update_sync": report})
+    assert "update host syncs and CUDA graph: no CUDA" in text

@@ -9,6 +9,10 @@ r"""Everything a GPU run must show, in one go: ``tools/gpu_check.sh`` (or ``pyth
    checkpoint, and a resume of the same folder;
 4. the projection of a paper run's wall-clock (1.01M frames) from the measured rates.
 
+Beside step 2 (``update_without_host``): the host synchronisations of an unlogged update on
+CUDA (``torch.cuda.set_sync_debug_mode``), and the update captured whole as a CUDA graph timed
+beside the eager and compiled ones (skipped on a CPU).
+
 It writes ``report.json`` and ``summary.txt`` into ``--out`` (default ``gpu_check/``). ``--quick``
 runs the same steps at the debug size on the CPU in a few minutes (tests/test_gpu_check.py).
 """
@@ -84,6 +88,95 @@ def compile_time(size: str, device: str, batch: tuple[int, int]) -> dict:
     return {"first_update_s": times[0], "second_update_s": times[1], "compile_s": times[0] - times[1]}
 
 
+def update_without_host(size: str, device: str, batch: tuple[int, int], updates: int = 5) -> dict:
+    """The update's host synchronisations and what capturing it as one CUDA graph gives.
+
+    ``host_syncs``: the synchronisations ``torch.cuda.set_sync_debug_mode("warn")`` reports over
+    ``updates`` unlogged updates and their latent write-backs (the loop's update lines; 0 is the
+    aim), with where they happen. Then seconds per update, ``updates`` back to back and one
+    synchronisation at the end (as the loop queues them): eager, compiled
+    (``infra.compile.compile_agent``), and the eager update captured whole as a
+    ``torch.cuda.CUDAGraph`` on static input buffers and replayed (its error, if the capture
+    fails). On a CPU: skipped.
+    """
+    import warnings
+
+    import numpy as np
+    import torch
+
+    import train
+    from infra.compile import compile_agent
+    from replay import Replay, replay_spec
+    if not device.startswith("cuda"):
+        return {"skipped": "no CUDA: host synchronisations and the CUDA-graph capture need a GPU"}
+    cfg = train.Config(**train.SIZES[size], size=size, amp=True, compile=False)
+    obs_space = {"image": ((64, 64, 3), np.uint8)}
+    spec = replay_spec(obs_space, 6, cfg.stoch, cfg.classes, cfg.deter)
+    replay = Replay(4 * (batch[1] + 1), 1, spec, device=device)
+    for _ in range(4 * (batch[1] + 1)):
+        replay.add({name: torch.zeros((1, *shape), dtype=dtype) for name, (shape, dtype) in spec.items()}
+                   | {"image": torch.randint(0, 255, (1, 64, 64, 3), dtype=torch.uint8)})
+
+    def loop_step(agent, sample):
+        result = agent.update(sample)
+        replay.write_latents(sample, result.stoch, result.deter)
+        return result
+
+    def per_update(step) -> float:
+        torch.cuda.synchronize()
+        start = time.perf_counter()
+        for _ in range(updates):
+            step()
+        torch.cuda.synchronize()
+        return (time.perf_counter() - start) / updates
+
+    out = {}
+    agent = train.build_agent(cfg, obs_space, 6, torch.device(device))
+    for _ in range(3):
+        loop_step(agent, replay.sample(*batch))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            for _ in range(updates):
+                loop_step(agent, replay.sample(*batch))
+        finally:
+            torch.cuda.set_sync_debug_mode(0)
+    syncs = [w for w in caught if "synchroniz" in str(w.message).lower()]
+    out["host_syncs"] = {"updates": updates, "count": len(syncs),
+                         "where": sorted({f"{Path(w.filename).name}:{w.lineno}" for w in syncs})[:10]}
+    out["eager_s"] = per_update(lambda: loop_step(agent, replay.sample(*batch)))
+    static = replay.sample(*batch)  # the graph's input buffers; each replay copies a new sample in
+    try:
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                agent.update(static)
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            captured = agent.update(static)
+
+        def graph_step():
+            for name, value in replay.sample(*batch).items():
+                static[name].copy_(value)
+            graph.replay()
+            replay.write_latents(static, captured.stoch, captured.deter)
+        out["graph_s"] = per_update(graph_step)
+        out["graph_finite"] = bool(captured.finite)
+    except Exception as exc:  # the capture is an experiment: report why it failed
+        out["graph_error"] = f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0][:300]}"
+    compiled = train.build_agent(cfg, obs_space, 6, torch.device(device))
+    compile_agent(compiled)
+    for _ in range(3):  # compiles
+        loop_step(compiled, replay.sample(*batch))
+    out["compiled_s"] = per_update(lambda: loop_step(compiled, replay.sample(*batch)))
+    if "graph_s" in out:
+        out["graph_speedup_over_eager"] = out["eager_s"] / out["graph_s"]
+    return out
+
+
 def projection(update_s: float, agent_steps_per_s: float, frames: int = PAPER_FRAMES, train_ratio: int = 512,
                batch: tuple[int, int] = (16, 64), repeat: int = 2, eval_every: int = 10_000,
                eval_episodes: int = 10, episode_steps: int = 500, eval_rate: float | None = None) -> dict:
@@ -133,6 +226,11 @@ def main(argv=None) -> int:
         if code == 0:
             report[name] = json.loads((out / f"{name}.json").read_text())
     report["compile"] = compile_time(size, device, batch)
+    # 2b. The update's host synchronisations, and the whole update captured as one CUDA graph.
+    try:
+        report["update_sync"] = update_without_host(size, device, batch)
+    except Exception as exc:  # a measurement, not a gate: the report says what failed
+        report["update_sync"] = {"error": f"{type(exc).__name__}: {exc}"[:300]}
 
     # 3. A short run with the defaults, then a resume of the same folder.
     run_dir = out / "walker_walk"
@@ -187,6 +285,15 @@ def summary(report: dict) -> str:
     compiled = report.get("compile", {})
     if compiled:
         lines.append(f"compilation: {compiled['compile_s']:.1f} s (first compiled update {compiled['first_update_s']:.1f} s)")
+    sync = report.get("update_sync", {})
+    if "host_syncs" in sync:
+        lines.append(f"update host syncs: {sync['host_syncs']['count']} over {sync['host_syncs']['updates']} unlogged "
+                     f"updates {sync['host_syncs']['where'] or ''}")
+        graph = (f"CUDA graph {sync['graph_s']:.3f} s ({sync['graph_speedup_over_eager']:.2f}x eager)"
+                 if "graph_s" in sync else f"CUDA graph failed: {sync.get('graph_error')}")
+        lines.append(f"update back to back: eager {sync['eager_s']:.3f} s, compiled {sync['compiled_s']:.3f} s, {graph}")
+    elif sync:
+        lines.append(f"update host syncs and CUDA graph: {sync.get('skipped') or sync.get('error')}")
     for name, step in report["steps"].items():
         lines.append(f"{name}: exit {step['exit_code']} in {step['seconds']:.0f} s"
                      + (f", resumed {step['resumed']}" if "resumed" in step else ""))
