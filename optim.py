@@ -44,27 +44,26 @@ class LaProp(torch.optim.Optimizer):
         """One LaProp step of every tensor with a gradient.
 
         Args:
-            lr: η_t of this step, a number or a 0-dim tensor (default: each group's ``lr``).
+            lr: η_t of this step, a number or a 0-dim float64 tensor (default: each group's ``lr``).
             finite: None, or a 0-dim bool tensor; where it is False the step leaves the weights
-                and the whole state (t, L_t, m, v) as they were, decided on the device.
+                and the whole state (t, L_t, m, v) as they were, decided on the device
+                (``advance_counters``: the gradients are zeroed, β₁ = β₂ = 1, no step).
         """
         loss = None
         if closure is not None:
             with torch.enable_grad():
                 loss = closure()
         for group in self.param_groups:
-            beta1, beta2 = group["betas"]
             eta, eps = group["lr"] if lr is None else lr, group["eps"]
             for counters, params in self.cohorts(group):
-                bias, rate, size = advance_counters(*counters, eta, beta1, beta2, finite)
+                beta1, beta2, bias, rate, size = advance_counters(*counters, eta, *group["betas"], finite)
                 for param in params:
-                    grad, state = param.grad, self.state[param]
+                    grad, state = zero_unless(finite, param.grad), self.state[param]
                     exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
-                    new_sq = torch.addcmul(exp_avg_sq * beta2, grad, grad, value=1 - beta2)  # v_t
-                    normed = grad / ((new_sq / bias).sqrt() + eps)  # n_t
-                    new_avg = torch.addcmul(exp_avg * beta1, normed, rate)  # m_t, rate = (1 − β₁) η_t
-                    new_param = torch.addcmul(param, new_avg, size)  # θ − (η_t / L_t) m_t
-                    keep_where_(finite, (exp_avg_sq, exp_avg, param), (new_sq, new_avg, new_param))
+                    exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - group["betas"][1])  # v_t
+                    normed = grad / ((exp_avg_sq / bias).sqrt() + eps)  # n_t
+                    exp_avg.mul_(beta1).addcmul_(normed, rate)  # m_t, rate = (1 − β₁) η_t
+                    param.addcmul_(exp_avg, size)  # θ ← θ − (η_t / L_t) m_t
         return loss
 
     def cohorts(self, group: dict) -> list[tuple[tuple, list]]:
@@ -143,27 +142,44 @@ def advance_counters(step: torch.Tensor, lr_sum: torch.Tensor, lr, beta1: float,
     False), in the float64 operations of the plain scalar arithmetic, term for term.
 
     Returns:
-        (1 − β₂ᵗ, (1 − β₁) η_t, −η_t / L_t), 0-dim float64 tensors: the bias correction of v_t,
-        the rate of n_t in m_t and the step size on m_t (a float32 weight takes them as float32,
-        as it takes the python numbers of the plain arithmetic).
+        (β₁, β₂, 1 − β₂ᵗ, (1 − β₁) η_t, −η_t / L_t): the decays, the bias correction of v_t, the
+        rate of n_t in m_t and the step size on m_t, 0-dim float64 tensors (a float32 weight takes
+        them as float32, as it takes the python numbers of the plain arithmetic; the decays stay
+        numbers when ``finite`` is None). Where ``finite`` is False: β₁ = β₂ = 1 and step size −0,
+        which with a zero gradient (``zero_unless``) leave v, m and θ as they were, bit for bit
+        (v ← v·1 + 0 and m ← m·1 + 0·rate, both never −0; θ ← θ + (−0)·m: the same number, a
+        weight at −0.0 with m < 0 coming back as +0.0).
     """
     if not torch.is_tensor(lr):  # a python η: its tensor, filled on the device (no copy from the host)
         lr = torch.full_like(lr_sum, lr)
     t = step + 1
     new_lr_sum = lr_sum * beta1 + lr * (1 - beta1)  # L_t
-    keep_where_(finite, (step, lr_sum), (t, new_lr_sum))
-    return 1 - beta2 ** t, lr * (1 - beta1), -lr / new_lr_sum  # (-η) / L_t: a true division, as in float64
+    bias, rate, size = 1 - beta2 ** t, lr * (1 - beta1), -lr / new_lr_sum  # (-η) / L_t: a true division
+    if finite is None:
+        step.copy_(t)
+        lr_sum.copy_(new_lr_sum)
+        return beta1, beta2, bias, rate, size
+    torch.where(finite, t, step, out=step)
+    torch.where(finite, new_lr_sum, lr_sum, out=lr_sum)
+    one = torch.ones_like(lr_sum)
+    return (torch.where(finite, beta1, one), torch.where(finite, beta2, one), bias, rate,
+            torch.where(finite, size, -0.0))
+
+
+def zero_unless(finite, grad: torch.Tensor) -> torch.Tensor:
+    """``grad`` where ``finite`` (a 0-dim bool tensor) is True, else zeros, in place on the device
+    (a NaN/Inf gradient of a skipped step goes no further); ``finite`` None: ``grad``."""
+    if finite is None:
+        return grad
+    return torch.where(finite, grad, torch.zeros((), dtype=grad.dtype, device=grad.device), out=grad)
 
 
 @torch.no_grad()
-def keep_where_(finite, tensors, new) -> None:
-    """``tensors`` ← ``new`` where ``finite`` (a 0-dim bool tensor) is True, else as they were, on
-    the device (no host synchronisation); ``finite`` None: always."""
+def keep_where_(keep, tensors, new) -> None:
+    """``tensors`` ← ``new`` where ``keep`` (a 0-dim bool tensor) is True, else as they were, on
+    the device (no host synchronisation)."""
     for tensor, value in zip(tensors, new, strict=True):
-        if finite is None:
-            tensor.copy_(value)
-        else:
-            torch.where(finite, value, tensor, out=tensor)
+        torch.where(keep, value, tensor, out=tensor)
 
 
 def warmup_lr(update, lr: float = 4e-5, warmup: int = 1000):

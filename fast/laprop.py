@@ -17,14 +17,16 @@ from __future__ import annotations
 
 import torch
 
-from optim import advance_counters, keep_where_
+from optim import advance_counters, zero_unless
 
 
-def _add_scaled_(tensors: list, others: list, scalar: torch.Tensor, on_cpu: bool) -> list:
-    """tensors + scalar · others (``scalar`` a 0-dim tensor), out of place."""
+def _add_scaled_(tensors: list, others: list, scalar: torch.Tensor, on_cpu: bool) -> None:
+    """tensors += scalar · others (``scalar`` a 0-dim tensor), in place."""
     if on_cpu:
-        return [torch.addcmul(tensor, other, scalar) for tensor, other in zip(tensors, others)]
-    return torch._foreach_add(tensors, torch._foreach_mul(others, scalar))
+        for tensor, other in zip(tensors, others):
+            tensor.addcmul_(other, scalar)
+    else:
+        torch._foreach_add_(tensors, torch._foreach_mul(others, scalar))
 
 
 @torch.no_grad()
@@ -35,23 +37,22 @@ def foreach_step(self, closure=None, *, lr=None, finite=None):
         with torch.enable_grad():
             loss = closure()
     for group in self.param_groups:
-        beta1, beta2 = group["betas"]
         eta, eps = group["lr"] if lr is None else lr, group["eps"]
         for counters, params in self.cohorts(group):
-            bias, rate, size = advance_counters(*counters, eta, beta1, beta2, finite)
+            beta1, beta2, bias, rate, size = advance_counters(*counters, eta, *group["betas"], finite)
             on_cpu = params[0].device.type == "cpu"
-            grads = [p.grad for p in params]
+            grads = [zero_unless(finite, p.grad) for p in params]
             exp_avgs = [self.state[p]["exp_avg"] for p in params]
             exp_avg_sqs = [self.state[p]["exp_avg_sq"] for p in params]
-            new_sqs = torch._foreach_mul(exp_avg_sqs, beta2)
-            torch._foreach_addcmul_(new_sqs, grads, grads, value=1 - beta2)  # v_t
-            denom = torch._foreach_div(new_sqs, bias)
+            torch._foreach_mul_(exp_avg_sqs, beta2)
+            torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - group["betas"][1])  # v_t
+            denom = torch._foreach_div(exp_avg_sqs, bias)
             torch._foreach_sqrt_(denom)
             torch._foreach_add_(denom, eps)
             normed = torch._foreach_div(grads, denom)  # n_t
-            new_avgs = _add_scaled_(torch._foreach_mul(exp_avgs, beta1), normed, rate, on_cpu)  # m_t
-            new_params = _add_scaled_(params, new_avgs, size, on_cpu)  # θ − (η_t / L_t) m_t
-            keep_where_(finite, [*exp_avg_sqs, *exp_avgs, *params], [*new_sqs, *new_avgs, *new_params])
+            torch._foreach_mul_(exp_avgs, beta1)
+            _add_scaled_(exp_avgs, normed, rate, on_cpu)  # m_t
+            _add_scaled_(params, exp_avgs, size, on_cpu)  # θ ← θ − (η_t / L_t) m_t
     return loss
 
 

@@ -196,7 +196,9 @@ def test_the_gpu_form_of_the_fast_step_scales_like_the_cpu_form():
     gen = torch.Generator().manual_seed(0)
     tensors, others = [torch.randn(7, 3, generator=gen), torch.randn(5, generator=gen)], [torch.randn(7, 3), torch.randn(5)]
     scalar = torch.tensor(-3.7e-4, dtype=torch.float64)
-    for cpu_form, gpu_form, t, o in zip(_add_scaled_(tensors, others, scalar, True),
-                                         _add_scaled_(tensors, others, scalar, False), tensors, others):
-        torch.testing.assert_close(gpu_form, cpu_form, rtol=1e-6, atol=1e-7)
-        torch.testing.assert_close(cpu_form, t + float(scalar) * o, rtol=1e-6, atol=1e-7)
+    cpu_form, gpu_form = [t.clone() for t in tensors], [t.clone() for t in tensors]
+    _add_scaled_(cpu_form, others, scalar, True)
+    _add_scaled_(gpu_form, others, scalar, False)
+    for cpu, gpu, t, o in zip(cpu_form, gpu_form, tensors, others):
+        torch.testing.assert_close(gpu, cpu, rtol=1e-6, atol=1e-7)
+        assert torch.equal(cpu, t.add(o, alpha=float(scalar)))  # the plain form's rounding
