@@ -198,10 +198,14 @@ def env_kwargs(cfg, evaluation: tuple | None = None) -> dict:
 def check_config(cfg) -> None:
     """ValueError (one line) when a run's ``config.Config`` cannot work for its task: an unknown
     task name, or Distracting Control Suite settings that cannot work (its extra missing, a
-    background without videos; ``suites.distracting.check_config``); ImportError (one line naming
-    the install) when the task's suite is an optional extra that is not installed."""
-    suite_name = check_task(cfg.task)
-    extra = {"atari": atari, "crafter": crafter, "memorymaze": memory_maze}.get(suite_name)
+    background without videos; ``suites.distracting.check_config``)."""
+    distracting.check_config(cfg, check_task(cfg.task))
+
+
+def check_installed(task: str) -> None:
+    """ImportError (one line naming the install) when ``task``'s suite is an optional extra that
+    is not installed here (Atari, Crafter, Memory Maze; the Distracting Control Suite's extra is
+    checked by ``check_config``), so that a run says so before it starts anything."""
+    extra = {"atari": atari, "crafter": crafter, "memorymaze": memory_maze}.get(check_task(task))
     if extra is not None and extra.missing_extra():
         raise ImportError(extra.missing_extra())
-    distracting.check_config(cfg, suite_name)

@@ -74,10 +74,14 @@ def train(cfg: Config) -> dict:
     generators come back; the envs start new episodes). Without a logdir, the run's own folder
     (``infra.cli.default_logdir``): the same command finds it again and resumes.
     """
-    if not cfg.logdir:
+    named = not cfg.logdir
+    if named:
         cfg = dataclasses.replace(cfg, logdir=default_logdir(cfg, RECIPES, SIZES, suite_settings))
-        print(f"run folder: {cfg.logdir}", file=sys.stderr)
-    with Run(cfg, build_agent, open_envs, RESUME_MUST_MATCH) as run:
+    with Run(cfg, build_agent, open_envs, RESUME_MUST_MATCH, frames_per_update_of(cfg)) as run:
+        # Said once the run has started, so that a run that cannot start prints its error line alone.
+        if named:
+            print(f"run folder: {cfg.logdir}", file=sys.stderr)
+        announce_protocol(cfg.task)
         if run.complete:
             print(f"the run in {run.logdir} is complete ({run.progress.step} frames): raise --steps to train "
                   "longer", file=sys.stderr)
@@ -217,19 +221,29 @@ def check_config(cfg: Config, model_fields=MODEL_FIELDS) -> None:
 def main(cfg: Config) -> dict:
     """Check ``cfg``, set up the process (threads, allocator, seeds), then train or dry-run."""
     check_config(cfg, MODEL_FIELDS)
+    try:
+        envs.check_installed(cfg.task)  # a missing extra is one line, before anything starts
+    except ImportError as exc:
+        raise ConfigError(str(exc)) from None
     device = resolve_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if device.type == "cpu" and cfg.fast and cfg.keep_freed_memory:
         keep_freed_memory()
     seed_everything(cfg.seed)
-    protocol = suite_settings(cfg.task)
-    if protocol:  # shown, since they differ from the DMC defaults of --help
-        print(f"benchmark protocol of {cfg.task}: " + ", ".join(f"{k} {v}" for k, v in protocol.items())
-              + " (a --recipe and explicit flags override it)", file=sys.stderr)
     if cfg.dry_run:
-        return dry_run(cfg, build_agent, open_envs)
+        result = dry_run(cfg, build_agent, open_envs)
+        announce_protocol(cfg.task)  # after it, so that a dry run that fails prints its error line alone
+        return result
     return train(cfg)
+
+
+def announce_protocol(task: str) -> None:
+    """Print the benchmark protocol of ``task``'s suite, if any: it differs from the DMC defaults of --help."""
+    protocol = suite_settings(task)
+    if protocol:
+        print(f"benchmark protocol of {task}: " + ", ".join(f"{k} {v}" for k, v in protocol.items())
+              + " (a --recipe and explicit flags override it)", file=sys.stderr)
 
 
 def cli(argv=None) -> int:

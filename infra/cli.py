@@ -187,5 +187,5 @@ def check_config(cfg, model_fields, check_task=None) -> None:
     if check_task is not None:
         try:
             check_task(cfg)  # the task's name and its suite's settings (docs/benchmarks.md)
-        except (ValueError, ImportError) as exc:  # ImportError: the suite's extra is not installed
+        except ValueError as exc:
             raise ConfigError(str(exc)) from None

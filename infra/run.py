@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import sys
@@ -32,13 +33,14 @@ import torch
 
 from infra import checkpoint
 from infra.device import replay_device as choose_replay_device, resolve_device, to_device
-from infra.files import atomic_write
 from infra.lock import LogdirLock
 from infra.logger import Logger
 from infra.memory import check_replay_memory
+from infra.projection import UpdateClock, wants_projection
 from infra.replay_files import PersistentReplay
 from infra.run_envs import env_seed, env_setup_errors, eval_env_count, start_envs
 from infra.signals import StopSignals
+from infra.skips import NonFiniteUpdates, SkipGuard  # noqa: F401  (NonFiniteUpdates: part of this interface)
 from infra.video import side_by_side, write_video
 from replay import replay_spec
 
@@ -50,10 +52,6 @@ class Stopped(Exception):
         super().__init__(f"stopped by {signal.Signals(signum).name} at frame {step}: checkpoint saved in "
                          f"{logdir}; run the same command again to resume")
         self.exit_code = 128 + signum
-
-
-class NonFiniteUpdates(RuntimeError):
-    """Too many consecutive updates had a NaN/Inf loss or gradient; the run stopped."""
 
 
 @dataclasses.dataclass
@@ -92,9 +90,11 @@ class Run:
         open_envs: callable(cfg, seed, count, evaluation=False) → a vector env of the task
             (``train.open_envs``); ``evaluation``: the envs of ``train.evaluate``.
         must_match: Config fields a resumed run must share with its checkpoint.
+        frames_per_update: frames collected per update (``train.frames_per_update_of``): a CPU
+            run of the paper's recipe projects its time from it (``infra/projection.py``).
     """
 
-    def __init__(self, cfg, build_agent, open_envs, must_match):
+    def __init__(self, cfg, build_agent, open_envs, must_match, frames_per_update: float | None = None):
         self.cfg, self.device = cfg, resolve_device(cfg.device)
         assert cfg.logdir, "train.train names the run folder (infra.cli.default_logdir)"
         self.logdir = checkpoint.check_logdir(Path(cfg.logdir))
@@ -107,6 +107,8 @@ class Run:
         self.current = self.previous = None  # checkpoint.summary of checkpoint.pt, checkpoint-previous.pt
         self._evaluation_rng = None  # the generators as the current evaluation began
         self._stop = StopSignals()
+        self.frames_per_update, self._clock = frames_per_update, None
+        self.skips = SkipGuard(self)  # updates skipped for a NaN/Inf: counted, and too many in a row stop the run
 
     def _read_checkpoint(self) -> None:
         """The checkpoint to resume from (None: a fresh run), its counters and the two kept checkpoints."""
@@ -159,6 +161,8 @@ class Run:
         checkpoint.prepare(self.logdir, self.config, self.saved, self.replay, self.previous)  # the first write
         self.logger = Logger(self.logdir, cfg.steps, start=p.step, wandb_project=getattr(cfg, "wandb", ""),
                              config=self.config)
+        if self.frames_per_update and wants_projection(cfg, self.device):
+            self._clock = UpdateClock(math.ceil((cfg.steps - p.step) / self.frames_per_update), cfg.size)
         if self.saved:
             checkpoint.set_rng_state(self.saved["rng"])  # last: nothing since the checkpoint has drawn
             self.saved = None  # the weights are in the agent now; the counters and summaries stay
@@ -272,12 +276,14 @@ class Run:
         (the only updates whose metrics are copied to the host), with the collapse monitor.
         """
         p, agent = self.progress, self.agent
+        if self._clock is not None:
+            self._clock.tick()  # a CPU run of the paper's recipe says once how long it will take
         logged, skips = p.step >= p.next_log, {}
         if self.replay.device.type == "cpu":
-            if not self._booked_on_host(bool(result.finite), sample):
+            if not self.skips.on_host(bool(result.finite), sample):
                 return False
         else:
-            in_a_row = self._count_skips_on_device(result.finite, sample, read=logged)
+            in_a_row = self.skips.on_device(result.finite, sample, read=logged)
             if logged:
                 p.skips_in_a_row = in_a_row
                 skips = {"opt/skips_in_a_row": in_a_row} if in_a_row else {}
@@ -294,55 +300,3 @@ class Run:
                 p.next_log += self.cfg.log_every
             self.logger.progress(p.step, updates)  # the bar's update count
         return True
-
-    def _booked_on_host(self, finite: bool, sample: dict) -> bool:
-        """The skip count of a replay in host memory, as the host knows each update's flag."""
-        p, agent = self.progress, self.agent
-        if finite:
-            p.skips_in_a_row = 0
-            return True
-        p.skips_in_a_row += 1
-        self.logger.write(p.step, {"opt/skipped": int(agent.skipped), "opt/skips_in_a_row": p.skips_in_a_row})
-        self.logger.progress(p.step, int(agent.updates))  # current at a stop too
-        if p.skips_in_a_row >= self.cfg.max_skips:
-            raise self.non_finite_stop(sample)
-        return False
-
-    def _count_skips_on_device(self, finite, sample: dict, read: bool) -> int | None:
-        """Consecutive skips on the device: the run now and the longest since the last read (both
-        start from the checkpoint's count). ``read``: copy them to the host (one transfer), stop
-        the run if the longest reached ``max_skips``, and return the run now."""
-        if getattr(self, "_skip_counts", None) is None:  # (run now, longest since the last read)
-            self._skip_counts = torch.full((2,), self.progress.skips_in_a_row, dtype=torch.int64, device=finite.device)
-        counts = self._skip_counts
-        run = torch.where(finite, 0, counts[0] + 1)
-        counts.copy_(torch.stack([run, torch.maximum(counts[1], run)]))
-        if not read:
-            return None
-        in_a_row, longest = counts.tolist()
-        counts[1] = in_a_row
-        if longest >= self.cfg.max_skips:
-            self.progress.skips_in_a_row = longest
-            raise self.non_finite_stop(sample)
-        return in_a_row
-
-    def non_finite_stop(self, sample: dict) -> NonFiniteUpdates:
-        """Save the offending batch for inspection and say which checkpoint to resume from: the last
-        one, unless no update after it was finite (its weights may then be the cause) and the one
-        before it is kept."""
-        path = self.logdir / "nonfinite_batch.pt"
-        atomic_write(path, lambda handle: torch.save({k: v.cpu() for k, v in sample.items()}, handle))
-        p, updates = self.progress, int(self.agent.updates)
-        last, previous = self.logdir / "checkpoint.pt", self.logdir / checkpoint.PREVIOUS
-        frame = f"frame {self.current['step']}" if self.current else "none written"
-        if self.current is None or updates > self.current["updates"]:
-            advice = f"{last} ({frame}) is the last good checkpoint: resume from it with a lower --lr"
-        elif self.previous is None:
-            advice = f"{last} ({frame}) is the only checkpoint kept: resume from it with a lower --lr"
-        else:
-            advice = (f"no update since {last} ({frame}) was finite, so its weights may be the cause: resume from "
-                      f"the checkpoint before it, {previous} (frame {self.previous['step']}), by renaming that file "
-                      "to checkpoint.pt, with a lower --lr")
-        return NonFiniteUpdates(
-            f"{p.skips_in_a_row} consecutive updates had a non-finite loss or gradient (frame {p.step}, "
-            f"after {updates} good updates): saved the last batch to {path}; {advice}")

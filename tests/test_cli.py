@@ -203,3 +203,15 @@ def test_progress_bar_counts_whole_frames_and_leaves_evaluations_out_of_the_rate
     logger.progress(3004, 9)  # a run ends a few frames past --steps: the bar stops at its total
     assert "3,000/3,000" in str(logger.bar)
     logger.close()
+
+
+def test_a_run_whose_suite_extra_is_missing_prints_its_error_line_alone(monkeypatch, capsys, tmp_path):
+    """Not the suite's protocol first and the error after it: the one line a user needs, exit 2."""
+    from suites import atari
+    monkeypatch.setattr(atari, "missing_extra", lambda: "Atari needs ale-py, not installed: pip install -r "
+                                                        "requirements-atari.txt (docs/benchmarks.md)")
+    code = train.cli(["--task", "atari_pong", "--logdir", str(tmp_path / "run")])
+    assert code == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "error: Atari needs ale-py, not installed: pip install -r requirements-atari.txt (docs/benchmarks.md)"]
+    assert not (tmp_path / "run").exists()  # nothing started, nothing written

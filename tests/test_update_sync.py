@@ -17,6 +17,7 @@ import fast
 from agent import Agent
 from baselines import representation_term
 from infra.run import NonFiniteUpdates, Progress, Run
+from infra.skips import SkipGuard
 from optim import clip_grad_agc_, warmup_lr
 from test_agent import DEBUG, OBS, A, B, T, random_replay
 
@@ -201,7 +202,8 @@ def device_run(agent, tmp_path, max_skips=3):
     run.cfg = types.SimpleNamespace(max_skips=max_skips, log_every=10**9, rep_loss="r2")
     run.progress, run.agent, run.device, run.logdir = Progress(next_log=10**9), agent, torch.device("cpu"), tmp_path
     run.replay = types.SimpleNamespace(device=torch.device("cuda"))
-    run.current = run.previous = None
+    run.current = run.previous = run._clock = None
+    run.skips = SkipGuard(run)
     run.logger = types.SimpleNamespace(records=[], write=lambda step, record: run.logger.records.append(record),
                                        progress=lambda step, updates: None)
     return run
