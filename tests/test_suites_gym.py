@@ -331,3 +331,35 @@ def test_a_space_the_adapter_cannot_take_stops_the_run_in_one_line(tmp_path, cap
                       "--logdir", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and err[-1].startswith("error: ") and "Tuple" in err[-1], err
+
+
+@pytest.mark.slow
+def test_cartpole_from_state_learns(tmp_path):
+    """The debug agent learns CartPole-v1 from its state vector through the gym: route.
+
+    A uniformly random policy scores about 22 per episode (measured below); the untrained greedy
+    policy about 12-14. Measured with these settings on a 2-core CPU (about 2 minutes a run): the
+    greedy evaluation at 6,000 frames (733 updates) reached 337 with seed 0 (12 -> 70 -> 212 ->
+    337 at 0/2k/4k/6k frames, from the command line; 276 when this test ran, against a random 21.1)
+    and 220 with seed 1 (11 -> 92 -> 92 -> 220); the `cpu` recipe's
+    small model reached 464 at 4,000 frames. The assertion asks for 4x the random policy."""
+    import train
+
+    env, rng, returns = gym.make("gym:CartPole-v1", seed=0, obs="state", action_repeat=1), np.random.default_rng(0), []
+    for _ in range(20):
+        obs, total = env.reset(), 0.0
+        while not obs["is_last"]:
+            obs = env.step(np.eye(2, dtype=np.float32)[rng.integers(2)])
+            total += float(obs["reward"])
+        returns.append(total)
+    env.close()
+    random_return = float(np.mean(returns))
+    assert 15 < random_return < 30, random_return
+    cfg = train.parse_args(["--task", "gym:CartPole-v1", "--obs", "state", "--size", "debug", "--steps", "6000",
+                            "--action-repeat", "1", "--envs", "4", "--train-ratio", "64", "--batch-length", "32",
+                            "--lr", "3e-4", "--warmup", "100", "--eval-every", "6000", "--eval-episodes", "10",
+                            "--video-every", "0", "--threads", "1", "--device", "cpu", "--logdir",
+                            str(tmp_path / "run")])
+    result = train.main(cfg)
+    print(f"random {random_return:.1f}, learned {result['eval/return']:.1f}")
+    assert result["eval/return"] > 4 * random_return, (random_return, result)
