@@ -201,13 +201,8 @@ class Agent(nn.Module):
         if slow_before is not None:
             keep_where_(skipped, list(self.behavior.slow_critic.parameters()), slow_before)
         keep_where_(skipped, list(self.behavior.ret_norm.buffers()), norm_before)
-        term = self.world_model.term
-        if term is None:
-            return
-        if hasattr(term, "undo_where"):
-            term.undo_where(term_before, skipped)
-        elif not bool(finite):  # a term without a device form of its undo: the host decides
-            term.undo(term_before)
+        if self.world_model.term is not None:
+            self.world_model.term.undo_where(term_before, skipped)
 
     def split_sample(self, sample: dict):
         r"""A replay sample of T + 1 steps → the T training steps, with a_{t−1} beside o_t, and the

@@ -21,11 +21,11 @@ Shapes: B batch, T time, N = B·T, E embedding, F feature, S × K latents, A act
 
 from __future__ import annotations
 
+from typing import Callable, Protocol
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-from typing import Callable, Protocol
 
 from distributions import TwoHot, symexp_bins
 from networks import ConvEncoder, MLP, MLPEncoder, Projector
@@ -61,6 +61,10 @@ class RepresentationTerm(Protocol):
 
     def undo(self, saved) -> None:
         """The update was skipped (a non-finite loss or gradient): undo ``before_losses``."""
+
+    def undo_where(self, saved, skipped: torch.Tensor) -> None:
+        """``undo`` where ``skipped`` (a 0-dim bool tensor) is True, decided on the device; the agent
+        calls it after every update (``baselines.terms.Term`` gives a host-side default from ``undo``)."""
 
 
 class Encoder(nn.Module):
