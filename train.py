@@ -24,6 +24,7 @@ import sys
 import numpy as np
 import torch
 
+import baselines  # the paper's other representation terms (§4), joined to the agent at its one seam
 import config
 import envs
 import fast
@@ -37,12 +38,11 @@ from infra.dry_run import dry_run
 from infra.memory import keep_freed_memory
 from infra.run import NonFiniteUpdates, Run, Stopped
 
+
 def build_agent(cfg: Config, obs_space: dict, action_dim: int, device: torch.device,
                 discrete: bool = False) -> Agent:
     """The agent of ``cfg``: the Config's numbers become the modules' keyword arguments
     (``discrete``: the env's actions are one-hot over ``action_dim`` choices)."""
-    import baselines  # the baselines (paper §4) join the agent here, at its one seam
-
     model = {name: getattr(cfg, name) for name in MODEL_FIELDS}
     model.update(r2_lambda=cfg.r2_lambda, free_nats=cfg.free_nats, unimix=cfg.unimix, bins=cfg.bins,
                  representation=baselines.representation_term(cfg))  # None: R2-Dreamer's L_R2
