@@ -40,7 +40,7 @@ MODEL_FIELDS = ("deter", "hidden", "stoch", "classes", "blocks", "depth", "units
 RECIPES = {
     "paper": {},
     "cpu": dict(size="small", steps=20_000, envs=4, train_ratio=64, batch_length=32, lr=3e-4, warmup=100,
-                eval_every=5_000, replay_capacity=100_000, pro_freeze=100, threads=1),
+                eval_every=5_000, replay_capacity=100_000, pro_freeze=100, shadow_size=1024),
     "smoke": dict(size="debug", steps=1_000, envs=1, train_ratio=32, batch_size=8, batch_length=16, warmup=10,
                   eval_every=1_000, eval_episodes=1, log_every=250, replay_capacity=5_000, video_every=0, threads=1),
 }
@@ -174,6 +174,8 @@ class Config:
                                           "--no-replay-on-device keeps it in host memory and copies each batch")
     keep_freed_memory: bool = field(True, "CPU: glibc keeps freed buffers for the next update (~1.3x faster updates here)")
     fast_render: bool = field(False, "MuJoCo: no shadows/AA/reflections (faster, changes the images)")
+    shadow_size: int = field(0, "MuJoCo: texels per side of the shadow map (0: the task's own, 2048 on DMC; "
+                             "1024 renders faster and changes a negligible share of pixels, docs/speed.md)")
     video_every: int = field(10, "write a video of one eval episode every N evaluations (0: never)")
     video_size: int = field(256, "pixels of the larger render beside the agent's view in the videos")
     wandb: str = field("", "W&B project to mirror the scalars and videos to (pip install -r "

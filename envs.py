@@ -118,7 +118,8 @@ def check_task(name: str) -> str:
 
 
 def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_repeat: int | None = None,
-             fast_render: bool = False, distraction: distracting.Distraction | None = None):
+             fast_render: bool = False, distraction: distracting.Distraction | None = None,
+             shadow_size: int = 0):
     """Build one environment by name.
 
     Args:
@@ -133,6 +134,8 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
             but the images differ from the paper's).
         distraction: ``dcs_<task>`` only: what the Distracting Control Suite distracts
             (``suites.distracting.Distraction``; default: its defaults).
+        shadow_size: MuJoCo tasks only: texels per side of the shadow map (0: the task's own,
+            2048 on DMC; ``suites.rendering.set_shadow_size``).
 
     Returns:
         An env with ``reset()``, ``step(action)``, ``obs_space``, ``action_dim``, ``discrete``,
@@ -151,7 +154,8 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
         raise ValueError(f"distraction settings apply to the Distracting Control Suite's "
                          f"{distracting.PREFIX}<task> tasks only, not {task!r}")
     if suite_name == "gym":
-        return gym.make(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat, fast_render=fast_render)
+        return gym.make(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat, fast_render=fast_render,
+                        shadow_size=shadow_size)
     if suite_name == "synthetic":
         synthetic = SyntheticDotDiscrete if task == "synthetic_dot_discrete" else SyntheticDot
         return synthetic(seed=seed, obs=obs, size=size, action_repeat=action_repeat)
@@ -164,9 +168,9 @@ def make_env(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_re
     rendering.select_backend()  # before MuJoCo is imported
     if suite_name == "metaworld":
         return MetaWorldEnv(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat,
-                            fast_render=fast_render)
+                            fast_render=fast_render, shadow_size=shadow_size)
     return DMCEnv(task, seed=seed, obs=obs, size=size, action_repeat=action_repeat,
-                  fast_render=fast_render, distraction=distraction)
+                  fast_render=fast_render, distraction=distraction, shadow_size=shadow_size)
 
 
 class VectorEnv(vector_env.VectorEnv):
@@ -189,7 +193,7 @@ def env_kwargs(cfg, evaluation: tuple | None = None) -> dict:
     envs, ``suites.distracting.from_config``). Training, evaluation and every tool build a run's
     env from this, so they all build the same one."""
     kwargs = dict(obs=cfg.obs, size=(cfg.image_size, cfg.image_size), action_repeat=cfg.action_repeat,
-                  fast_render=cfg.fast_render)
+                  fast_render=cfg.fast_render, shadow_size=cfg.shadow_size)
     if check_task(cfg.task) == "distracting":
         kwargs["distraction"] = distracting.from_config(cfg, evaluation)
     return kwargs

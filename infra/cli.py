@@ -164,6 +164,8 @@ def check_config(cfg, model_fields, check_task=None) -> None:
     such as ``envs.check_config``)."""
     if cfg.threads < 0:
         raise ConfigError(f"--threads must be 0 (torch's default) or more, got {cfg.threads}")
+    if cfg.shadow_size < 0:
+        raise ConfigError(f"--shadow-size must be 0 (the task's own) or more texels, got {cfg.shadow_size}")
     check_positive(cfg, ("steps", "envs", "train_ratio", "batch_size", "batch_length", "action_repeat", "image_size",
                          "eval_every", "eval_episodes", "log_every", "replay_capacity", "horizon", "warmup",
                          "max_skips", "discount_horizon", "slow_critic_every", "bins", *model_fields))

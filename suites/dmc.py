@@ -59,7 +59,7 @@ class DMCEnv:
 
     def __init__(self, task: str, seed: int = 0, obs: str = "pixels", size=(64, 64),
                  action_repeat: int = 2, fast_render: bool = False, episode_frames: int = 1000,
-                 distraction: distracting.Distraction | None = None):
+                 distraction: distracting.Distraction | None = None, shadow_size: int = 0):
         """Load the task.
 
         Args:
@@ -73,6 +73,7 @@ class DMCEnv:
             episode_frames: frames per episode (1000 → 500 agent steps at repeat 2).
             distraction: ``dcs_<task>`` only: the Distracting Control Suite's settings
                 (``suites/distracting.py``; default ``distracting.Distraction()``).
+            shadow_size: texels per side of MuJoCo's shadow map (0: the task's own, 2048).
         """
         check_obs_args(obs, action_repeat)
         self._height, self._width = check_size(size)
@@ -98,6 +99,7 @@ class DMCEnv:
                 self._env = suite.load(domain, task_name, task_kwargs={"random": seed})
         if fast_render:
             rendering.apply_fast_render(self._env.physics.model)
+        rendering.set_shadow_size(self._env.physics.model, shadow_size)
         self.task = task
         self._camera = CAMERAS.get(domain, 0)
         self._obs = obs

@@ -129,7 +129,8 @@ class GymEnv:
     flags = FLAGS
 
     def __init__(self, task: str, seed: int = 0, obs: str = "pixels", size=(64, 64),
-                 action_repeat: int = 2, time_limit: int | None = None, fast_render: bool = False):
+                 action_repeat: int = 2, time_limit: int | None = None, fast_render: bool = False,
+                 shadow_size: int = 0):
         """Make the env.
 
         Args:
@@ -140,6 +141,7 @@ class GymEnv:
             action_repeat: env steps per agent step.
             time_limit: env steps per episode (gymnasium's TimeLimit); None: the registered one.
             fast_render: MuJoCo envs only: no shadows, multisampling or reflections (faster).
+            shadow_size: MuJoCo envs only: texels per side of the shadow map (0: the model's own).
         """
         check_obs_args(obs, action_repeat)
         self._height, self._width = check_size(size)
@@ -163,6 +165,8 @@ class GymEnv:
         self._can_render = bool(options.get("render_mode"))
         if fast_render and self._mujoco:  # before the first render creates the GL context
             rendering.apply_fast_render(self._env.unwrapped.model)
+        if self._mujoco:
+            rendering.set_shadow_size(self._env.unwrapped.model, shadow_size)
         self._rendered_once, self._done, self._first_reset, self._closed = False, True, True, False
         try:
             self._layout(self._env.observation_space, self._env.action_space)

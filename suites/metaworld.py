@@ -61,7 +61,7 @@ class MetaWorldEnv:
     log_keys = ()
 
     def __init__(self, task: str, seed: int = 0, obs: str = "pixels", size=(64, 64),
-                 action_repeat: int = 2, fast_render: bool = False):
+                 action_repeat: int = 2, fast_render: bool = False, shadow_size: int = 0):
         """Build the MT1 env.
 
         Args:
@@ -71,6 +71,7 @@ class MetaWorldEnv:
             size: (height, width) of the image.
             action_repeat: env steps per agent step.
             fast_render: switch off shadows, multisampling and reflections (changes images).
+            shadow_size: texels per side of MuJoCo's shadow map (0: the model's own).
         """
         check_obs_args(obs, action_repeat)
         self._height, self._width = check_size(size)
@@ -91,6 +92,7 @@ class MetaWorldEnv:
         env.model.cam_pos[env.model.camera("corner2").id] = (0.75, 0.075, 0.7)
         if fast_render:
             rendering.apply_fast_render(env.model)
+        rendering.set_shadow_size(env.model, shadow_size)
         self._env = env
         self.task = task
         self._obs = obs

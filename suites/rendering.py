@@ -174,6 +174,19 @@ def apply_fast_render(model) -> None:
     model.mat_reflectance[:] = 0
 
 
+def set_shadow_size(model, texels: int) -> None:
+    """Give MuJoCo's shadow map ``texels`` × ``texels`` texels (0: keep the model's own size).
+
+    dm_control's tasks ask for 2048² (suite/common/visual.xml) for a 64×64 image; 1024² renders
+    faster and changes a negligible share of the pixels (docs/speed.md has the measurement:
+    ``python tools/render_check.py``). Must run before the first render, because ``shadowsize``
+    is read when the rendering context is created. ``model`` is a ``mujoco.MjModel`` (or
+    dm_control's wrapper of one).
+    """
+    if texels:
+        model.vis.quality.shadowsize = int(texels)
+
+
 _OPEN_ENVS: weakref.WeakSet = weakref.WeakSet()
 
 
