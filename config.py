@@ -31,8 +31,8 @@ SIZES = {
 MODEL_FIELDS = ("deter", "hidden", "stoch", "classes", "blocks", "depth", "units")
 # Recipes: named sets of settings, applied before the --size preset and the explicit flags (which
 # win). `paper` is the paper's protocol (the defaults); `cpu` learns a DMC pixel task visibly on
-# two CPU cores (a whole walker_stand run: 22 minutes alone on a host with bf16 units, 57-80 minutes
-# two at a time on AVX2-only hosts; docs/speed.md); `smoke` runs the whole loop (collection, updates, evaluation,
+# two CPU cores (a whole walker_stand run alone on a 2-core host with bf16 units: 18 minutes, 24 in
+# float32; 57-80 minutes two at a time, one thread each, on AVX2-only hosts; docs/speed.md); `smoke` runs the whole loop (collection, updates, evaluation,
 # checkpoint) in about two minutes. Neither `cpu` nor `smoke` is a setting of the paper
 # (docs/results.md: what they change and what they learn). `cpu` keeps DreamerPro's prototype
 # freeze at the paper's share of a run (10,000 of 252,500 updates, 4 %; a 20k-40k-frame cpu run
@@ -162,8 +162,9 @@ class Config:
     depth: int = field(16, "CNN depth (channels of the first stage / 2)")
     units: int = field(256, "MLP width U")
 
-    threads: int = field(0, "torch threads of the update (0: torch's default, one per core); with several runs "
-                         "on one machine give each cores / runs (tools/sweep.py --local does)",
+    threads: int = field(0, "torch threads (0: torch's default, OMP_NUM_THREADS or one per core); runs side by "
+                         "side want cores / runs each (tools/sweep.py --local sets it; two 2-thread runs on 2 "
+                         "cores update 2x slower than at --threads 1)",
                          section="engineering: the same method, faster or safer (docs/speed.md, docs/runs.md)")
     fast: bool = field(True, "exact speed rewrites (fast/; --no-fast runs the plain forms the code defines)")
     compile: bool | None = field(None, "torch.compile the model (default: on for CUDA)")

@@ -160,6 +160,7 @@ def test_help_groups_are_the_sections_the_fields_declare(capsys):
 @pytest.mark.parametrize("args, message", [
     (["--batch-length", "1"], "--batch-length must be at least 2"),
     (["--lr", "abc"], "argument --lr: expects a number, got 'abc'"),
+    (["--shadow-size", "-1"], "--shadow-size must be 0 (the task's own) or more texels, got -1"),
 ])
 def test_bad_values_are_one_line(args, message, capsys):
     assert train.cli(["--task", "synthetic_dot", "--size", "debug", "--dry-run", *args]) == 2

@@ -215,6 +215,24 @@ def test_fast_render_switches_off_shadows_multisampling_reflections():
     assert fast.shape == slow.shape and not np.array_equal(fast, slow)
 
 
+def test_shadow_size_sets_the_shadow_map_and_keeps_the_images():
+    """shadow_size sets MuJoCo's shadow map before the first render (0 keeps dm_control's 2048²),
+    and the cpu recipe's 1024² changes a negligible share of the agent's pixel values: over
+    walker states that fill the frame differently, fewer than 0.5 % differ by more than 2 of 255
+    levels (tools/render_check.py measured 0.07 % on 300 states), where --fast-render changes
+    tens of percent."""
+    from tools import render_check
+
+    assert envs.make_env("walker_stand", 0).physics.model.vis.quality.shadowsize == 2048
+    small = envs.make_env("walker_stand", 0, shadow_size=1024)
+    assert small.physics.model.vis.quality.shadowsize == 1024
+    small.close()
+    result = render_check.check_task("walker_stand", {"shadow1024": {"shadow_size": 1024},
+                                                      "fast": {"fast_render": True}}, states=12, size=64, seed=0)
+    assert 0 < result["shadow1024"]["share_over_2"] < 0.005
+    assert result["fast"]["share_over_2"] > 0.05
+
+
 # ----------------------------------------------------------------------------- DMC-Subtle
 
 PAPER_SUBTLE_SIZES = {  # paper §4 (DMC-Subtle): the shrunk sizes

@@ -330,6 +330,18 @@ def test_local_sweep_of_two_tiny_real_runs_then_nothing_to_do(tmp_path):
     assert "nothing to do: all 2 run(s) are finished" in again.stderr
 
 
+def test_the_cpu_recipe_takes_the_thread_share_its_runner_exports():
+    """The cpu recipe sets no thread count of its own, so a run of --local N has the
+    OMP_NUM_THREADS that local_setup exports (torch reads it when it loads) and a run alone one
+    thread per core (docs/speed.md: two 2-thread runs side by side on 2 cores are 2x slower)."""
+    code = ("import torch, train; cfg = train.parse_args(['--recipe', 'cpu']); "
+            "assert cfg.threads == 0, cfg.threads; print(torch.get_num_threads())")
+    shared = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert shared.returncode == 0, shared.stderr
+    assert shared.stdout.strip() == "1"
+
+
 def test_local_jobs_share_the_cores_out(monkeypatch):
     """--local N: each job's torch gets cores / N threads (an OMP_NUM_THREADS set by the user stays)."""
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
