@@ -26,11 +26,10 @@ Shapes: B × T replay batch, N = B·T, S × K latents, D deter, A actions, F fea
 from __future__ import annotations
 
 import contextlib
+from typing import Callable
 
 import torch
 import torch.nn as nn
-
-from typing import Callable
 
 from behavior import ActorCritic
 from networks import count_parameters

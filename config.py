@@ -32,8 +32,8 @@ MODEL_FIELDS = ("deter", "hidden", "stoch", "classes", "blocks", "depth", "units
 # Recipes: named sets of settings, applied before the --size preset and the explicit flags (which
 # win). `paper` is the paper's protocol (the defaults); `cpu` learns a DMC pixel task visibly on
 # two CPU cores (a whole walker_stand run alone on a 2-core host with bf16 units: 18 minutes, 24 in
-# float32; 57-80 minutes two at a time, one thread each, on AVX2-only hosts; docs/speed.md); `smoke` runs the whole loop (collection, updates, evaluation,
-# checkpoint) in about two minutes. Neither `cpu` nor `smoke` is a setting of the paper
+# float32; 57-80 minutes two at a time, one thread each, on AVX2-only hosts; docs/speed.md);
+# `smoke` runs the whole loop (collection, updates, evaluation, checkpoint) in about two minutes. Neither `cpu` nor `smoke` is a setting of the paper
 # (docs/results.md: what they change and what they learn). `cpu` keeps DreamerPro's prototype
 # freeze at the paper's share of a run (10,000 of 252,500 updates, 4 %; a 20k-40k-frame cpu run
 # makes 1,250-2,500 updates): 100 updates, not the 10,000 that would outlast the whole run.
@@ -72,7 +72,7 @@ class Config:
     """Every setting of a run. Defaults: the paper's DMC runs (the official dmc_vision, size12M)."""
 
     recipe: str = field("paper", "named settings: paper (the paper's runs), cpu (learns on 2 CPU cores in "
-                        "22-80 minutes, by host: docs/speed.md) or smoke (the whole loop in about two minutes); explicit flags win",
+                        "18-80 minutes, by host: docs/speed.md) or smoke (the whole loop in about two minutes); explicit flags win",
                         choices=tuple(RECIPES),
                         section="the run")
     task: str = field("walker_walk", "task name; --list-tasks prints them all")

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import json
 import sys
-
-import numpy as np
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from infra.checkpoint import CheckpointError
