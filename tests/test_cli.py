@@ -206,6 +206,27 @@ def test_progress_bar_counts_whole_frames_and_leaves_evaluations_out_of_the_rate
     logger.close()
 
 
+def test_the_bar_s_last_line_gives_the_whole_run_s_time_and_rate(tmp_path, capsys):
+    """In a log file the bar prints once a minute at most: an evaluation leaves out its own time,
+    not the training since the last print, and the last line is the whole run's wall-clock time."""
+    clock = [1000.0]
+    logger = Logger(tmp_path, total=1000)
+    assert logger.bar.mininterval == 60.0  # pytest's stderr is no terminal
+    logger.bar._time = lambda: clock[0]
+    logger.bar.start_t = logger.bar.last_print_t = clock[0]
+    clock[0] += 30.0  # the frame-0 evaluation
+    logger.write(0, {"eval/return": 0.0})
+    for frame in range(100, 1001, 100):  # 100 s of training, 10 s per 100 frames
+        clock[0] += 10.0
+        logger.progress(frame, frame // 10)
+    clock[0] += 20.0  # the last evaluation
+    logger.write(1000, {"eval/return": 5.0})
+    assert logger.bar.format_dict["elapsed"] == pytest.approx(100.0)  # the training alone
+    logger.close()
+    last = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert re.search(r"1,000/1,000 frames \[02:30<00:00, +6\.67frame/s, eval 5\.0\]", last), last  # 1000 / 150 s
+
+
 def test_a_run_whose_suite_extra_is_missing_prints_its_error_line_alone(monkeypatch, capsys, tmp_path):
     """Not the suite's protocol first and the error after it: the one line a user needs, exit 2."""
     from suites import atari
