@@ -1,8 +1,12 @@
 """The docs name only what exists: every `module.name` and `test_file.test_name` on
-docs/method.md resolves, and the README's relative links point at files of the repository."""
+docs/method.md resolves, and the README's relative links point at files of the repository; and
+the figures they quote from a source file (docs/run_data, docs/data) are that file's values,
+rounded once."""
 
 import importlib
+import json
 import re
+from decimal import ROUND_HALF_UP, Decimal
 from pathlib import Path
 
 import pytest
@@ -42,3 +46,111 @@ def test_relative_links_point_at_files(page):
     text = (ROOT / page).read_text()
     for target in re.findall(r"\]\(([^)#:\s]+)(?:#[^)]*)?\)", text):
         assert (ROOT / page).parent.joinpath(target).exists(), f"{page} links to missing {target}"
+
+
+# ------------------------------------------------------------------ figures against their sources
+# A figure the docs quote from a file of docs/run_data is compared here with that file's value,
+# rounded once (half away from zero) to the digits the doc writes.
+RUN_DATA = ROOT / "docs" / "run_data"
+SPEED_RUNS = RUN_DATA / "speed"
+
+
+def page(name: str) -> str:
+    """A doc page with its line breaks and runs of spaces as single spaces (prose wraps anywhere)."""
+    return " ".join((ROOT / name).read_text().split())
+
+
+def rounded(value: float, digits: int = 0) -> str:
+    """``value`` rounded once to ``digits`` decimals, half away from zero, with thousands commas."""
+    number = Decimal(repr(float(value))).quantize(Decimal(1).scaleb(-digits), ROUND_HALF_UP)
+    return f"{number:,}"
+
+
+def bench_run(folder: str) -> dict:
+    """The split of a whole run, ``tools/bench.py --run``: its bench_run.json."""
+    return json.loads((SPEED_RUNS / folder / "bench_run.json").read_text())["run"]
+
+
+def eval_returns(folder: Path) -> list:
+    """The run's greedy evaluation returns in frame order, from its metrics.jsonl."""
+    records = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    return [record["eval/return"] for record in sorted(records, key=lambda r: r["step"]) if "eval/return" in record]
+
+
+# The cpu recipe's whole runs (docs/results.md's table, docs/speed.md's split): label → run folder.
+CPU_RECIPE_RUNS = {
+    "walker_stand": "walker_stand-pixels-small-r2-cpu-bf16host-2threads-shadow1024",
+    "cartpole_swingup (first runs of the recipe on it), seed 0":
+        "cartpole_swingup-pixels-small-r2-cpu-bf16host-2threads-shadow1024",
+    "cartpole_swingup, seed 100": "cartpole_swingup-pixels-small-r2-cpu-bf16host-2threads-shadow1024-seed100",
+    "walker_stand, float32 (`--no-amp`)": "walker_stand-pixels-small-r2-cpu-fp32-2threads-shadow1024",
+}
+BEFORE = "walker_stand-pixels-small-r2-cpu-bf16host"  # one thread, dm_control's 2048² shadow map
+
+
+def test_the_cpu_recipe_table_of_results_md_is_its_run_data():
+    text = page("docs/results.md")
+    for label, folder in CPU_RECIPE_RUNS.items():
+        run = bench_run(folder)
+        returns = " / ".join(rounded(value) for value in eval_returns(SPEED_RUNS / folder))
+        row = (f"| {label} | {rounded(run['total_s'] / 60, 1)} min | {rounded(run['update']['s'])} s | "
+               f"{rounded(run['evaluate']['s'])} s | {returns} |")
+        assert row in text, f"docs/results.md: the row of {label} should read {row}"
+    before = bench_run(BEFORE)
+    assert (f"the same walker_stand run took {rounded(before['total_s'] / 60, 1)} minutes there (one thread, "
+            f"updates {rounded(before['update']['s'])} s) and evaluated "
+            + " / ".join(rounded(value) for value in eval_returns(SPEED_RUNS / BEFORE))) in text
+
+
+def test_the_whole_run_split_of_speed_md_is_its_run_data():
+    text = page("docs/speed.md")
+    before, after = bench_run(BEFORE), bench_run(CPU_RECIPE_RUNS["walker_stand"])
+
+    def wall(run, part, cpu_digits=0):  # "874 s (874)": wall-clock seconds (CPU seconds)
+        return f"{rounded(run[part]['s'])} s ({rounded(run[part]['cpu_s'], cpu_digits)})"
+
+    def each(run, part, digits=0, scale=1, unit="s"):
+        return f"{rounded(run[part]['s'] / run[part]['calls'] * scale, digits)} {unit} each"
+
+    def whole(run):
+        return f"**{rounded(run['total_s'])} s ({rounded(run['total_s'] / 60, 1)} min)**"
+
+    rows = [
+        f"| updates | {before['update']['calls']:,} | {wall(before, 'update')}, {each(before, 'update', 2)} | "
+        f"**{rounded(after['update']['s'])} s** ({rounded(after['update']['cpu_s'])}), {each(after, 'update', 2)} |",
+        f"| acting (4 envs) | {before['act']['calls']:,} | {wall(before, 'act')} | {wall(after, 'act')} |",
+        f"| env steps (4 envs) | {before['env_step']['calls']:,} | {wall(before, 'env_step', 1)}, "
+        f"{each(before, 'env_step', 0, 1000, 'ms')} | {wall(after, 'env_step')}, {each(after, 'env_step', 0, 1000, 'ms')} |",
+        f"| evaluation | {before['evaluate']['calls']} | {wall(before, 'evaluate')}, {each(before, 'evaluate')} | "
+        f"{wall(after, 'evaluate')}, {each(after, 'evaluate')} |",
+        f"| of which acting / env steps | {before['eval_act']['calls']:,} | {rounded(before['eval_act']['s'])} s / "
+        f"{rounded(before['eval_env_step']['s'])} s | {rounded(after['eval_act']['s'])} s / "
+        f"{rounded(after['eval_env_step']['s'])} s |",
+        f"| the rest (start-up, replay, logging, checkpoints) | | {wall(before, 'other')} | {wall(after, 'other')} |",
+        f"| **whole run** | | {whole(before)} | {whole(after)} |",
+    ]
+    for row in rows:
+        assert row in text, f"docs/speed.md: a row of the whole run's split should read {row}"
+
+    def arrows(folder):
+        return " → ".join(rounded(value) for value in eval_returns(SPEED_RUNS / folder))
+
+    assert f"before {arrows(BEFORE)}, after {arrows(CPU_RECIPE_RUNS['walker_stand'])}" in text
+    seed0, seed100 = (CPU_RECIPE_RUNS[f"cartpole_swingup{label}"] for label in
+                      (" (first runs of the recipe on it), seed 0", ", seed 100"))
+    run = bench_run(seed0)
+    assert (f"{rounded(run['total_s'])} s ({rounded(run['total_s'] / 60, 1)} min; updates {rounded(run['update']['s'])}"
+            f" s, evaluations {rounded(run['evaluate']['s'])} s, its renders cheaper than walker's), evaluated "
+            f"{arrows(seed0)}; seed 100 {rounded(bench_run(seed100)['total_s'])} s, {arrows(seed100)}") in text
+    fp32 = CPU_RECIPE_RUNS["walker_stand, float32 (`--no-amp`)"]
+    run = bench_run(fp32)
+    assert (f"took {rounded(run['total_s'])} s ({rounded(run['total_s'] / 60, 1)} min; updates "
+            f"{rounded(run['update']['s'])} s, {each(run, 'update', 2)}; evaluations {rounded(run['evaluate']['s'])} s) "
+            f"and evaluated {arrows(fp32)}") in text
+
+
+def test_the_readme_s_minutes_of_a_cpu_run_are_its_run_data():
+    text = page("README.md")
+    bf16, fp32 = (bench_run(CPU_RECIPE_RUNS[label]) for label in ("walker_stand", "walker_stand, float32 (`--no-amp`)"))
+    assert (f"run took {rounded(bf16['total_s'] / 60, 1)} minutes alone on a 2-core AMD EPYC with bf16 units and "
+            f"{rounded(fp32['total_s'] / 60, 1)} minutes in float32") in text
