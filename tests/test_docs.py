@@ -154,3 +154,25 @@ def test_the_readme_s_minutes_of_a_cpu_run_are_its_run_data():
     bf16, fp32 = (bench_run(CPU_RECIPE_RUNS[label]) for label in ("walker_stand", "walker_stand, float32 (`--no-amp`)"))
     assert (f"run took {rounded(bf16['total_s'] / 60, 1)} minutes alone on a 2-core AMD EPYC with bf16 units and "
             f"{rounded(fp32['total_s'] / 60, 1)} minutes in float32") in text
+
+
+def test_the_cpu_recipe_s_prototype_freeze_is_the_share_of_a_run_s_updates():
+    """100 frozen updates against the updates of whole cpu-recipe runs of 20k frames (bench_run.json)
+    and 40k frames (the continuation's evaluation.json), and against the paper's 252,500."""
+    short = bench_run(CPU_RECIPE_RUNS["walker_stand"])["update"]["calls"]
+    evaluation = RUN_DATA / "longer" / "dreamerpro" / "walker_stand" / "seed200" / "evaluation.json"
+    long = json.loads(evaluation.read_text())
+    assert long["frames"] == 40_000
+    share = (f"{rounded(100 * 100 / short)} % of a 20k-frame run's {short:,} updates, {rounded(100 * 100 / long['updates'])}"
+             f" % of a 40k-frame run's {long['updates']:,}, where the paper's 10,000 are "
+             f"{rounded(100 * 10_000 / 252_500)} % of its 252,500")
+    assert share in page("docs/results.md")
+
+
+def test_the_published_cartpole_balance_curve_is_quoted_from_the_reference_curves():
+    rows = [line.split(",") for line in (ROOT / "docs" / "data" / "reference_curves.csv").read_text().splitlines()]
+    curve = {int(row[3]): float(row[4]) for row in rows[1:] if row[:3] == ["dmc_proprio", "dreamerv3", "cartpole_balance"]}
+    first = min(frames for frames, value in curve.items() if value > 700)
+    before = max(frames for frames in curve if frames < first)
+    assert (f"DreamerV3's curve is {rounded(curve[before])} at {before // 1000}k frames, first above 700 at "
+            f"{first // 1000}k with {rounded(curve[first])}") in page("docs/results.md")
