@@ -176,3 +176,12 @@ def test_the_published_cartpole_balance_curve_is_quoted_from_the_reference_curve
     before = max(frames for frames in curve if frames < first)
     assert (f"DreamerV3's curve is {rounded(curve[before])} at {before // 1000}k frames, first above 700 at "
             f"{first // 1000}k with {rounded(curve[first])}") in page("docs/results.md")
+
+
+def test_every_fast_form_is_listed_among_the_deviations():
+    """docs/deviations.md names each exact speed rewrite of fast/ by its `fast.names()` name."""
+    import fast
+
+    text = (ROOT / "docs" / "deviations.md").read_text()
+    missing = [name for name in fast.names() if f"`{name}`" not in text]
+    assert not missing, f"docs/deviations.md does not list the fast forms {missing}"
