@@ -157,16 +157,23 @@ def test_the_readme_s_minutes_of_a_cpu_run_are_its_run_data():
 
 
 def test_the_cpu_recipe_s_prototype_freeze_is_the_share_of_a_run_s_updates():
-    """100 frozen updates against the updates of whole cpu-recipe runs of 20k frames (bench_run.json)
-    and 40k frames (the continuation's evaluation.json), and against the paper's 252,500."""
+    """`--pro-freeze N` freezes the prototypes for the first N - 1 updates (baselines/dreamerpro.py):
+    the cpu recipe's 99 against the updates of whole cpu-recipe runs of 20k frames (bench_run.json)
+    and 40k frames (the continuation's evaluation.json), the official 9,999 against the paper's
+    252,500; docs/results.md and docs/experiments.md quote the same counts."""
     short = bench_run(CPU_RECIPE_RUNS["walker_stand"])["update"]["calls"]
-    evaluation = RUN_DATA / "longer" / "dreamerpro" / "walker_stand" / "seed200" / "evaluation.json"
-    long = json.loads(evaluation.read_text())
-    assert long["frames"] == 40_000
-    share = (f"{rounded(100 * 100 / short)} % of a 20k-frame run's {short:,} updates, {rounded(100 * 100 / long['updates'])}"
-             f" % of a 40k-frame run's {long['updates']:,}, where the paper's 10,000 are "
-             f"{rounded(100 * 10_000 / 252_500)} % of its 252,500")
-    assert share in page("docs/results.md")
+    evaluation = json.loads((RUN_DATA / "longer" / "dreamerpro" / "walker_stand" / "seed200" / "evaluation.json")
+                            .read_text())
+    assert evaluation["frames"] == 40_000
+    long = evaluation["updates"]
+    assert (f"the first 99 updates frozen, `baselines/dreamerpro.py`: {rounded(100 * 99 / short)} % of a 20k-frame "
+            f"run's {short:,} updates, {rounded(100 * 99 / long)} % of a 40k-frame run's {long:,}, where the paper's "
+            f"9,999 are {rounded(100 * 9_999 / 252_500)} % of its 252,500") in page("docs/results.md")
+    text = page("docs/experiments.md")
+    assert (f"the first 99 updates ({rounded(100 * 99 / long)} % of a {long:,}-update, 40k-frame run; "
+            f"{rounded(100 * 99 / short)} % of a 20k-frame one's {short:,})") in text
+    assert f"cpu-scale run ({short:,} updates)" in text and f"At 20k frames ({short:,} updates)" in text
+    assert "first 9,999 updates" in text and "first 10,000 updates" not in text
 
 
 def test_the_published_cartpole_balance_curve_is_quoted_from_the_reference_curves():
