@@ -8,14 +8,14 @@ One update, in the official order:
     4. actor, critic and replay-value losses
     5. L = Σ_i scale_i · L_i, one backward pass through everything
     6. AGC (0.3, per tensor), LaProp step with the warm-up learning rate; a NaN/Inf loss or
-       gradient skips the step (decided on the device: the update never waits on the host)
+       gradient skips the step
     7. the fresh posteriors are returned for the replay write-back
 
     L = 1.0 L_dyn + 0.1 L_rep + 0.05 L_R2 + 1.0 L_rew + 1.0 L_con + 1.0 L_π + 1.0 L_V + 0.3 L_repval
 
 with L_R2 = redundancy_reduction_loss(P f_t, sg(e_t)). A baseline (paper §4) plugs in at one seam:
-its ``world_model.RepresentationTerm`` replaces L_R2 (its losses and scales, and its hooks around
-the update), and a batch ``transform`` (the shift augmentation) acts on the training batch.
+its ``world_model.RepresentationTerm`` replaces L_R2 (its losses, their scales and its modules),
+and a batch ``transform`` (the shift augmentation) acts on the training batch.
 
 Acting is the filtering step of the RSSM followed by a sample of π (training) or its mode
 (evaluation).
@@ -26,14 +26,14 @@ Shapes: B × T replay batch, N = B·T, S × K latents, D deter, A actions, F fea
 from __future__ import annotations
 
 import contextlib
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import torch
 import torch.nn as nn
 
 from behavior import ActorCritic
 from networks import count_parameters
-from optim import LaProp, clip_grad_agc_, keep_where_, warmup_lr
+from optim import LaProp, clip_grad_agc_, warmup_lr
 from world_model import WorldModel
 
 # The scale of every loss term (paper §3); the names must equal those the losses return.
@@ -42,30 +42,27 @@ LOSS_SCALES = {"dyn": 1.0, "rep": 0.1, "r2": 0.05, "reward": 1.0, "cont": 1.0,
                "policy": 1.0, "value": 1.0, "repval": 0.3}
 
 
-class UpdateResult:
+class UpdateResult(NamedTuple):
     r"""What one ``Agent.update`` gives back, all of it on the device.
 
     finite: 0-dim bool tensor, False where the update was skipped (a NaN/Inf loss or gradient).
-    values: the metrics, name → 0-dim tensor (the losses, their parts, the gradient norm).
-    lr: 0-dim float64, η of the last applied LaProp step (``opt/lr``).
+    metrics: name → 0-dim tensor: the losses, their parts, ``opt/grad_norm``, ``opt/lr`` (η_k of
+        this update's step, taken or skipped) and ``opt/finite``; ``floats()`` copies them.
     stoch (B, T, S, K), deter (B, T, D): the latents for ``Replay.write_latents``: the fresh
         posteriors, or for a skipped update the sample's stored ones (writing them changes nothing).
     """
 
-    def __init__(self, finite: torch.Tensor, values: dict, lr: torch.Tensor, stoch: torch.Tensor,
-                 deter: torch.Tensor):
-        self.finite, self.values, self.lr, self.stoch, self.deter = finite, values, lr, stoch, deter
+    finite: torch.Tensor
+    metrics: dict
+    stoch: torch.Tensor
+    deter: torch.Tensor
 
-    def metrics(self) -> dict:
-        """The metrics as python floats (float32 values, as logged), with ``opt/lr`` and
-        ``opt/finite`` (1.0 or 0.0): one copy from the device for all of them."""
-        floats = torch.stack([value.float().reshape(()) for value in self.values.values()]).double()
-        numbers = torch.cat([floats, torch.stack([self.lr.double(), self.finite.double()])]).tolist()
-        return dict(zip([*self.values, "opt/lr", "opt/finite"], numbers))
-
-    def __iter__(self):
-        """``metrics, stoch, deter = agent.update(sample)``, the metrics as floats (one copy)."""
-        return iter((self.metrics(), self.stoch, self.deter))
+    def floats(self) -> dict:
+        """The metrics as python floats (float32 values as logged; ``opt/lr`` float64): one copy
+        from the device for all of them."""
+        values = [value.reshape(()).to(torch.promote_types(value.dtype, torch.float32)).double()
+                  for value in self.metrics.values()]  # bf16 → float32 → float64; float64 stays
+        return dict(zip(self.metrics, torch.stack(values).tolist()))
 
 
 class Agent(nn.Module):
@@ -133,27 +130,59 @@ class Agent(nn.Module):
         return torch.autocast(device.type, dtype=torch.bfloat16, cache_enabled=not capturing)  # no cache then
 
     # ---------------------------------------------------------------------------- update
-    def update(self, sample: dict) -> "UpdateResult":
-        r"""One gradient update on a replay sample of B slices of T + 1 steps, queued on the device
-        with no host synchronisation: a non-finite loss or gradient is caught there (``finite``),
-        and the metrics stay there until asked for (``UpdateResult.metrics``).
+    def update(self, sample: dict) -> UpdateResult:
+        r"""One gradient update on a replay sample of B slices of T + 1 steps (the module docstring's
+        steps 1–7). A NaN/Inf loss or gradient skips the LaProp step (step 6): the weights, the
+        optimiser state and the update count stay as they were and the skip is counted, as the
+        official code's GradScaler skips such a step; what moved before the losses (the slow
+        critic, the return-scale EMAs, DreamerPro's targets) has moved, mixes of finite weights.
+
+        The host reads the skip flag here; ``fast.apply`` puts in place the form of this update
+        that decides it on the device and never waits on the host (fast/update.py).
 
         Args:
             sample: ``Replay.sample`` output; position 0 gives the context latent, positions
                 1 … T the data, and the action fed with o_t is the stored a_{t−1}.
-        Returns:
-            an ``UpdateResult``: the flag, the metrics as device tensors and the latents for
-            ``Replay.write_latents``; ``metrics, stoch, deter = agent.update(sample)`` unpacks
-            it with the metrics as python floats.
         """
-        device = next(self.parameters()).device
         batch, stoch0, deter0 = self.split_sample(sample)
-        term = self.world_model.term  # a baseline's representation term; None: L_R2
+        updates = int(self.updates)  # k, the completed updates
+        self.behavior.update_slow_critic(updates)  # 1. before the losses (official order)
+        total, metrics, post = self.losses(batch, stoch0, deter0)  # 2.–5.
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()  # 5. one backward pass through everything
+        grad_norms = clip_grad_agc_(self.trained, self.agc, self.agc_pmin)  # 6. (P,) norms before clipping
+        finite = bool(torch.isfinite(total) & torch.isfinite(grad_norms).all())
+        lr = warmup_lr(updates, self.lr, self.warmup)
+        if finite:
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+            self.optimizer.step()
+            self.updates += 1
+        else:  # a NaN/Inf never reaches the weights
+            self.skipped += 1
+        self.optimizer.zero_grad(set_to_none=True)
+        device = total.device
+        metrics.update({"opt/grad_norm": grad_norms.square().sum().sqrt(),
+                        "opt/lr": torch.tensor(lr, dtype=torch.float64, device=device),
+                        "opt/finite": torch.tensor(float(finite), device=device)})
+        if finite:  # 7. the fresh posteriors, detached: the replay stores them as constants
+            stoch, deter = post["stoch"].detach(), post["deter"].detach()
+        else:  # the sample's stored ones: writing them back changes nothing
+            stoch, deter = sample["stoch"][:, 1:], sample["deter"][:, 1:]
+        return UpdateResult(torch.tensor(finite, device=device), metrics, stoch, deter)
 
-        slow_before = self.behavior.update_slow_critic(self.updates)  # before the losses (official order)
-        norm_before = [stat.clone() for stat in self.behavior.ret_norm.buffers()]  # for a skipped update
-        term_before = term.before_losses(self.world_model) if term is not None else None  # DreamerPro: EMA step
-        with self._autocast(device):
+    def losses(self, batch: dict, stoch0: torch.Tensor, deter0: torch.Tensor):
+        r"""Steps 2–5 of the update: the world model's losses, imagination from sg(posteriors), the
+        return scale, the actor-critic's losses and their sum L = Σ_i scale_i · L_i.
+
+        Returns:
+            total: L, a scalar in float32 at least (bf16 losses under autocast are summed in
+                float32; float64 stays).
+            metrics: name → detached 0-dim tensor: ``loss/<name>`` of every term, ``loss/total``,
+                the world model's ``wm/…`` and the actor-critic's ``ac/…``.
+            post: the posteriors (stoch, deter, feat) of the batch, with gradient.
+        """
+        with self._autocast(stoch0.device):
             wm_losses, wm_metrics, post = self.world_model.loss(batch, stoch0, deter0)
             # sg: imagination starts from the posteriors as constants (no gradient through them).
             start_stoch = post["stoch"].detach().reshape(-1, *post["stoch"].shape[2:])  # (N, S, K)
@@ -163,45 +192,13 @@ class Agent(nn.Module):
             ac_losses, ac_metrics = self.behavior.loss(traj, scale, post["feat"], batch)
         losses = {**wm_losses, **ac_losses}
         assert losses.keys() == self.scales.keys(), f"loss names {sorted(losses)} != scale names {sorted(self.scales)}"
-        # In float32 at least (bf16 losses under autocast are summed in float32; float64 stays).
         total = sum(self.scales[name] * value.to(torch.promote_types(value.dtype, torch.float32))
                     for name, value in losses.items())
-
-        self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        if term is not None:
-            term.after_backward()  # DreamerPro: the prototypes stay put for the first updates
-        grad_norms = clip_grad_agc_(self.trained, self.agc, self.agc_pmin)  # (P,) norms before clipping
-        # A NaN/Inf loss or gradient never reaches the weights: the update leaves no trace but the count.
-        finite = torch.isfinite(total) & torch.isfinite(grad_norms).all()
-        lr = warmup_lr(self.updates, self.lr, self.warmup)  # on the device, from the completed updates
-        self.optimizer.step(lr=lr, finite=finite)  # weights and LaProp state kept where not finite
-        self._undo_where_skipped(finite, slow_before, norm_before, term_before)
-        last_lr = torch.where(finite, lr, warmup_lr((self.updates - 1).clamp(min=0), self.lr, self.warmup))
-        self.updates += finite
-        self.skipped += ~finite
-        self.optimizer.zero_grad(set_to_none=True)
-
         metrics = {f"loss/{name}": value for name, value in losses.items()}
         metrics.update({f"wm/{k}": v for k, v in wm_metrics.items()})
         metrics.update({f"ac/{k}": v for k, v in ac_metrics.items()})
-        metrics.update({"loss/total": total, "opt/grad_norm": grad_norms.square().sum().sqrt()})
-        # Detached: the replay stores them as constants (the context latents of later slices); a
-        # skipped update gives the sample's stored ones back, so writing them changes nothing.
-        stoch = torch.where(finite, post["stoch"].detach(), sample["stoch"][:, 1:])
-        deter = torch.where(finite, post["deter"].detach(), sample["deter"][:, 1:])
-        return UpdateResult(finite, {name: value.detach() for name, value in metrics.items()}, last_lr, stoch, deter)
-
-    @torch.no_grad()
-    def _undo_where_skipped(self, finite: torch.Tensor, slow_before, norm_before: list, term_before) -> None:
-        """A skipped update (``finite`` False, on the device) restores the slow critic, the return
-        scale's EMAs and the representation term's state (DreamerPro's EMA step)."""
-        skipped = ~finite
-        if slow_before is not None:
-            keep_where_(skipped, list(self.behavior.slow_critic.parameters()), slow_before)
-        keep_where_(skipped, list(self.behavior.ret_norm.buffers()), norm_before)
-        if self.world_model.term is not None:
-            self.world_model.term.undo_where(term_before, skipped)
+        metrics["loss/total"] = total
+        return total, {name: value.detach() for name, value in metrics.items()}, post
 
     def split_sample(self, sample: dict):
         r"""A replay sample of T + 1 steps → the T training steps, with a_{t−1} beside o_t, and the

@@ -179,30 +179,12 @@ class ActorCritic(nn.Module):
         return TwoHot((self.slow_critic if slow else self.critic)(feat), self.bins)
 
     @torch.no_grad()
-    def update_slow_critic(self, updates: int = 0):
+    def update_slow_critic(self, updates: int = 0) -> None:
         r"""θ' ← f θ + (1 − f) θ' with f = 0.02, before the losses of every ``slow_every``-th update
-        (every update in the paper's runs; ``updates`` counts the completed ones: an int, or the
-        agent's 0-dim count on the device, then the step is taken or not there, no host read).
-        Returns the slow critic's weights before the step (None if there was none), for
-        ``restore_slow_critic``."""
-        due = updates % self.slow_every == 0  # a bool, or a 0-dim bool tensor
-        if due is False:
-            return None
-        before = [slow.clone() for slow in self.slow_critic.parameters()]
-        for slow, online in zip(self.slow_critic.parameters(), self.critic.parameters()):
-            if due is True or self.slow_every == 1:
+        (every update in the paper's runs; ``updates`` counts the completed ones)."""
+        if updates % self.slow_every == 0:
+            for slow, online in zip(self.slow_critic.parameters(), self.critic.parameters()):
                 slow.lerp_(online, self.slow_fraction)
-            else:
-                torch.where(due, slow.lerp(online, self.slow_fraction), slow, out=slow)
-        return before
-
-    @torch.no_grad()
-    def restore_slow_critic(self, before) -> None:
-        """Undo ``update_slow_critic`` (``before``: what it returned): a skipped update leaves the
-        slow critic as it was."""
-        if before is not None:
-            for slow, old in zip(self.slow_critic.parameters(), before):
-                slow.copy_(old)
 
     @torch.no_grad()
     def imagine(self, world_model: ImaginationModel, stoch: torch.Tensor, deter: torch.Tensor) -> dict:

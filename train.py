@@ -33,7 +33,7 @@ from agent import Agent
 from config import MODEL_FIELDS, RECIPES, RESUME_MUST_MATCH, SIZES, SUITE_SETTINGS, Config  # noqa: F401
 from infra import checkpoint, cli as run_cli
 from infra.cli import ConfigError, default_logdir
-from infra.device import bf16_is_fast, compile_by_default, resolve_device, seed_everything
+from infra.device import bf16_is_fast, busy_cores_note, compile_by_default, resolve_device, seed_everything
 from infra.dry_run import dry_run
 from infra.memory import keep_freed_memory
 from infra.run import NonFiniteUpdates, Run, Stopped
@@ -107,9 +107,9 @@ def train(cfg: Config) -> dict:
             if p.step // (cfg.envs * cfg.action_repeat) > cfg.batch_length + 1 and replay.can_sample(cfg.batch_length):
                 for _ in range(updates_due(p, frames_per_update, cfg.pretrain)):
                     sample = replay.sample(cfg.batch_size, cfg.batch_length)
-                    result = agent.update(run.to_device(sample))  # queued on the device, nothing read back
-                    if run.updated(result, sample):  # False: skipped for a NaN/Inf (counted)
-                        replay.write_latents(sample, result.stoch, result.deter)  # fresh context latents
+                    result = agent.update(run.to_device(sample))  # fast/update.py: nothing read back
+                    run.updated(result, sample)  # skips counted, train metrics every log_every frames
+                    replay.write_latents(sample, result.stoch, result.deter)  # fresh context latents
             obs = run.train_envs.step(action.cpu().numpy())
         return run.result
 
@@ -228,6 +228,8 @@ def main(cfg: Config) -> dict:
     device = resolve_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    if note := busy_cores_note(cfg.threads, device):  # two runs at a thread per core fight over the cores
+        print(note, file=sys.stderr)
     if device.type == "cpu" and cfg.fast and cfg.keep_freed_memory:
         keep_freed_memory()
     seed_everything(cfg.seed)

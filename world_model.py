@@ -49,22 +49,10 @@ class RepresentationTerm(Protocol):
         """{name: nn.Module}: its modules, held by the world model under these names (the
         checkpoint keys ``world_model.<name>.…``) and counted by ``Agent.parameter_counts``."""
 
-    def __call__(self, world_model: "WorldModel", batch: dict, post: dict, feat: torch.Tensor,
-                 embed: torch.Tensor, context: tuple) -> tuple:
-        """(losses, metrics) of the batch: losses named as ``scales``, scalar tensors."""
-
-    def before_losses(self, world_model: "WorldModel"):
-        """Once per update, before its losses; returns what ``undo`` needs."""
-
-    def after_backward(self) -> None:
-        """After the backward pass, before gradient clipping and the optimiser step."""
-
-    def undo(self, saved) -> None:
-        """The update was skipped (a non-finite loss or gradient): undo ``before_losses``."""
-
-    def undo_where(self, saved, skipped: torch.Tensor) -> None:
-        """``undo`` where ``skipped`` (a 0-dim bool tensor) is True, decided on the device; the agent
-        calls it after every update (``baselines.terms.Term`` gives a host-side default from ``undo``)."""
+    def __call__(self, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
+                 context: tuple) -> tuple:
+        """(losses, metrics) of the batch: losses named as ``scales``, scalar tensors. Called once
+        per update; a term that keeps state between updates steps it here."""
 
 
 class Encoder(nn.Module):
@@ -189,7 +177,7 @@ class WorldModel(nn.Module):
             r2, r2_metrics = redundancy_reduction_loss(self.projector(flat_feat), flat_embed, self.r2_lambda)
             rep_losses, rep_metrics = {"r2": r2}, r2_metrics
         else:  # a baseline's term in place of L_R2 (paper §4)
-            rep_losses, rep_metrics = self.term(self, batch, post, feat, embed, (stoch, deter))
+            rep_losses, rep_metrics = self.term(batch, post, feat, embed, (stoch, deter))
         reward_nll = -self.reward_dist(feat).log_prob(batch["reward"].float())  # (B, T)
         cont_target = 1.0 - batch["is_terminal"].float()
         cont_nll = F.binary_cross_entropy_with_logits(

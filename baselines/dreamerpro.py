@@ -179,7 +179,7 @@ class DreamerProHead(nn.Module):
         num_prototypes: K (2500); proto_dim: P (32); temperature: τ (0.1).
         sinkhorn_eps, sinkhorn_iters: ε (0.05) and iterations (3) of ``sinkhorn``.
         ema_fraction: 0.05, applied at every update (the first copies outright).
-        freeze_prototypes: 10,000; the prototypes' gradient is zeroed while the EMA counter is
+        freeze_prototypes: 10,000; the prototypes take a zero gradient while the EMA counter is
             below it.
         warm_up: 1, leading steps of every sequence left out of L_swav and L_temp.
         shift: 3, the largest random shift in pixels (``augment.random_shift``).
@@ -240,44 +240,21 @@ class DreamerProHead(nn.Module):
         (2B, T, P). The caller takes no gradient (the targets are constants)."""
         return self.ema_obs_proj(self.ema_encoder(views))
 
-    def _moved_by_update(self) -> list:
-        """The tensors ``update_ema_`` changes in place."""
-        return [self.prototypes, *self.ema_encoder.parameters(), *self.ema_obs_proj.parameters(), self.ema_updates]
-
     @torch.no_grad()
-    def update_ema_(self, encoder: nn.Module) -> list:
+    def update_ema_(self, encoder: nn.Module) -> None:
         r"""Once per update, before the losses: renormalise the prototypes to unit length and move
         the EMA copies towards the online encoder and projection,
 
             c_k ← c_k / ‖c_k‖,   θ̄ ← m θ + (1 − m) θ̄,   m = 1 at the first call, else 0.05,
 
-        then count the update. (No host synchronisation: m is chosen on the device.) Returns what
-        it changed, as it was before, for ``restore_ema_`` (an update the NaN guard skips).
+        then count the update (``ema_updates``; m is chosen on the device, no host read). An
+        update whose optimiser step is skipped (a NaN/Inf) keeps this step, as the official code does.
         """
-        before = [tensor.clone() for tensor in self._moved_by_update()]
         self.prototypes.copy_(F.normalize(self.prototypes, dim=-1))
         mix = torch.where(self.ema_updates == 0, 1.0, self.ema_fraction).to(self.prototypes.dtype)
         ema_update_(self.ema_encoder, encoder, mix)
         ema_update_(self.ema_obs_proj, self.obs_proj, mix)
         self.ema_updates += 1
-        return before
-
-    @torch.no_grad()
-    def restore_ema_(self, before: list) -> None:
-        """Undo ``update_ema_`` (``before``: what it returned): a skipped update leaves the
-        prototypes, the EMA copies and their update count as they were."""
-        for tensor, old in zip(self._moved_by_update(), before, strict=True):
-            tensor.copy_(old)
-
-    @torch.no_grad()
-    def zero_frozen_prototype_grad_(self) -> None:
-        r"""After the backward pass, before clipping and the optimiser step: zero the prototypes'
-        gradient while ``ema_updates`` < ``freeze_prototypes`` (the official freezing; the
-        optimiser still steps them, with a zero gradient, so they do not move)."""
-        grad = self.prototypes.grad
-        if grad is not None:
-            frozen = self.ema_updates < self.freeze_prototypes
-            grad.copy_(torch.where(frozen, torch.zeros_like(grad), grad))
 
     def losses(self, obs_aug: dict, embed_aug: torch.Tensor, feat_aug: torch.Tensor):
         r"""L_swav, L_temp and L_norm on the two augmented views (module docstring).
@@ -295,7 +272,12 @@ class DreamerProHead(nn.Module):
         assert embed_aug.ndim == 3 and feat_aug.shape[:2] == embed_aug.shape[:2] and embed_aug.shape[0] % 2 == 0, \
             f"expected (2B, T, E) and (2B, T, F), got {tuple(embed_aug.shape)} and {tuple(feat_aug.shape)}"
         assert embed_aug.shape[1] > self.warm_up, "the sequence must be longer than warm_up"
-        prototypes = F.normalize(self.prototypes.float(), dim=-1)  # (K, P); gradient flows (unless frozen)
+        # Frozen while ema_updates (already counting this update) < freeze_prototypes: the
+        # prototypes take a zero gradient, as the official code zeroes theirs, so LaProp still
+        # steps them (t counts) without moving them. Selected on the device.
+        frozen = self.ema_updates < self.freeze_prototypes
+        prototypes = torch.where(frozen, self.prototypes.detach(), self.prototypes)
+        prototypes = F.normalize(prototypes.float(), dim=-1)  # (K, P)
         obs_proj = self.obs_proj(embed_aug).float()  # u, (2B, T, P)
         feat_proj = self.feat_proj(feat_aug).float()  # w, (2B, T, P)
         with torch.no_grad():  # sg: the targets come from the EMA encoder and projection
@@ -316,7 +298,7 @@ class DreamerProHead(nn.Module):
             used = torch.zeros(targets.shape[-1], device=targets.device)
             used.scatter_(0, targets.argmax(-1).reshape(-1), 1.0)
             metrics = {
-                "prototypes_frozen": (self.ema_updates < self.freeze_prototypes).float(),
+                "prototypes_frozen": frozen.float(),
                 "obs_norm": torch.linalg.vector_norm(obs_proj, dim=-1).mean(),
                 "feat_norm": torch.linalg.vector_norm(feat_proj, dim=-1).mean(),
                 "prototypes_used": used.sum(),

@@ -4,13 +4,13 @@ R2-Dreamer's world model computes L_R2 = redundancy_reduction_loss(P f_t, sg(e_t
 (world_model.py). A baseline replaces that one term: each class below is a
 ``world_model.RepresentationTerm`` that brings
 
-* its losses (``term(world_model, batch, post, feat, embed, context) → (losses, metrics)``) and
+* its losses (``term(batch, post, feat, embed, context) → (losses, metrics)``) and
   their names and scales (``scales``, in place of "r2" in ``Agent.scales``);
 * its modules (``parameter_groups``), which the world model holds under those names (the
-  checkpoint keys ``world_model.<name>.…``) and ``Agent.parameter_counts`` counts under them;
-* its hooks around the update (``before_losses``, ``after_backward``, ``undo``, and ``undo_where``,
-  the undo decided on the device): DreamerPro's EMA step and prototype freezing; nothing for
-  the others.
+  checkpoint keys ``world_model.<name>.…``) and ``Agent.parameter_counts`` counts under them.
+
+Nothing else: what a term keeps between updates (DreamerPro's EMA targets and prototype freeze)
+it does inside its own call, where the official code does it.
 
 ``baselines.representation_term`` picks one from the run's settings. Each class is built by the
 world model once its encoder and RSSM exist: ``Class(obs_space, encoder, rssm, units, depth,
@@ -31,31 +31,7 @@ from distributions import symlog
 from networks import MLP, Projector
 
 
-class Term:
-    """The hooks of a term that needs none: nothing happens around the update."""
-
-    name: str
-    scales: dict
-
-    def before_losses(self, world_model) -> None:
-        """Before the update's losses; returns what ``undo`` needs."""
-        return None
-
-    def after_backward(self) -> None:
-        """After the backward pass, before clipping and the optimiser step."""
-
-    def undo(self, saved) -> None:
-        """An update skipped for a non-finite loss or gradient: undo ``before_losses``."""
-
-    def undo_where(self, saved, skipped: torch.Tensor) -> None:
-        """``undo`` where ``skipped`` (a 0-dim bool tensor) is True, decided on the device: the
-        agent calls it after every update. A term with nothing to undo does nothing; one with its
-        own ``undo`` and no device form of it is asked on the host (a read of ``skipped``)."""
-        if type(self).undo is not Term.undo and bool(skipped):
-            self.undo(saved)
-
-
-class DecoderTerm(Term):
+class DecoderTerm:
     r"""DreamerV3's reconstruction term (``rep_loss: dreamer``): an image decoder and/or a
     symlog-MSE state head in place of the projector P (baselines/decoder.py).
 
@@ -80,7 +56,7 @@ class DecoderTerm(Term):
         return {name: module for name, module in (("decoder", self.decoder), ("state_decoder", self.state_decoder))
                 if module is not None}
 
-    def __call__(self, world_model, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
+    def __call__(self, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
                  context: tuple):
         """Losses {"image" and/or "state"}, no metrics (see the class docstring)."""
         losses = {}
@@ -94,7 +70,7 @@ class DecoderTerm(Term):
         return losses, {}
 
 
-class InfoNCETerm(Term):
+class InfoNCETerm:
     r"""Dreamer-InfoNCE (``rep_loss: infonce``): R2's projector P, the contrastive loss
     L_InfoNCE = infonce_loss(P f_t, sg(e_t)) over all N = B·T samples, scale 1.0
     (baselines/infonce.py)."""
@@ -108,7 +84,7 @@ class InfoNCETerm(Term):
     def parameter_groups(self) -> dict:
         return {"projector": self.projector}
 
-    def __call__(self, world_model, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
+    def __call__(self, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
                  context: tuple):
         """Losses {"infonce"}, metrics ``accuracy`` and ``positive_logit`` (``infonce_loss``)."""
         flat_feat, flat_embed = feat.reshape(-1, feat.shape[-1]), embed.reshape(-1, embed.shape[-1])  # (N, F), (N, E)
@@ -116,14 +92,14 @@ class InfoNCETerm(Term):
         return {"infonce": loss}, metrics
 
 
-class DreamerProTerm(Term):
+class DreamerProTerm:
     r"""DreamerPro (``rep_loss: dreamerpro``): L_swav, L_temp, L_norm on two shifted views of the
     batch, scale 1.0 each (baselines/dreamerpro.py, whose module docstring gives the equations).
 
     The views are filtered by a second pass of the RSSM (``observe``, with gradient) from the clean
-    pass's context latent, repeated twice. Around the update: the EMA targets move before the
-    losses, the prototypes' gradient is zeroed after the backward pass for the first updates, and
-    a skipped update restores the EMA step.
+    pass's context latent, repeated twice. Each call first moves the EMA targets (the official
+    order: once per update, before its DreamerPro losses, which nothing before them reads); the
+    prototypes take a zero gradient for the first updates (``DreamerProHead.losses``).
 
     Args: ``DreamerProHead``'s options (num_prototypes, proto_dim, temperature, sinkhorn_eps,
     sinkhorn_iters, ema_fraction, freeze_prototypes, warm_up, shift).
@@ -136,34 +112,22 @@ class DreamerProTerm(Term):
         if "image" not in obs_space:
             raise ValueError("rep_loss 'dreamerpro' augments images: it needs image observations (--obs pixels)")
         self.dreamerpro = DreamerProHead(encoder, encoder.out_features, rssm.feat_size, **options)
+        self.encoder, self.rssm = encoder, rssm  # the world model's own, for the pass over the views
 
     def parameter_groups(self) -> dict:
         return {"dreamerpro": self.dreamerpro}  # prototypes and projections (its EMA copies are not trained)
 
-    def __call__(self, world_model, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
+    def __call__(self, batch: dict, post: dict, feat: torch.Tensor, embed: torch.Tensor,
                  context: tuple):
-        """Losses {"swav", "temp", "norm"} and the head's metrics (``DreamerProHead.losses``)."""
+        """Losses {"swav", "temp", "norm"} and the head's metrics (``DreamerProHead.losses``), after
+        the step of the EMA targets (``DreamerProHead.update_ema_``)."""
         head = self.dreamerpro
+        head.update_ema_(self.encoder)  # the targets move before the losses
         # A second pass on two shifted views of the batch (2B sequences), from the same context.
         views = head.augment({k: batch[k] for k in ("image", "state", "prev_action", "is_first") if k in batch})
-        embed_aug = head.embed_views(world_model.encoder, views, embed)  # (2B, T, E)
+        embed_aug = head.embed_views(self.encoder, views, embed)  # (2B, T, E)
         stoch0, deter0 = context  # (B, S, K), (B, D)
-        post_aug = world_model.rssm.observe(stoch0.repeat(2, 1, 1), deter0.repeat(2, 1), views["prev_action"],
-                                            embed_aug, views["is_first"])
-        feat_aug = world_model.rssm.feature(post_aug["stoch"], post_aug["deter"])  # (2B, T, F)
+        post_aug = self.rssm.observe(stoch0.repeat(2, 1, 1), deter0.repeat(2, 1), views["prev_action"],
+                                     embed_aug, views["is_first"])
+        feat_aug = self.rssm.feature(post_aug["stoch"], post_aug["deter"])  # (2B, T, F)
         return head.losses(views, embed_aug, feat_aug)
-
-    def before_losses(self, world_model) -> list:
-        return self.dreamerpro.update_ema_(world_model.encoder)  # the EMA targets move before the losses
-
-    def after_backward(self) -> None:
-        self.dreamerpro.zero_frozen_prototype_grad_()  # the prototypes stay put for the first updates
-
-    def undo(self, saved: list) -> None:
-        self.dreamerpro.restore_ema_(saved)
-
-    @torch.no_grad()
-    def undo_where(self, saved: list, skipped: torch.Tensor) -> None:
-        """The EMA step kept, or restored where ``skipped``, on the device (no host read)."""
-        now = self.dreamerpro._moved_by_update()  # what ``update_ema_`` moved, as ``saved`` lists it
-        self.dreamerpro.restore_ema_([torch.where(skipped, old, new) for new, old in zip(now, saved, strict=True)])

@@ -10,7 +10,8 @@ small N that traffic costs more than the arithmetic. ``loop_weight_grads`` recor
 during the backward pass instead and forms Xᵀ G in one matmul over all T·N rows. The values
 and gradients are those of plain autograd (up to the order of float sums); only the speed
 changes. Inside the block each ``nn.Linear`` and ``networks.BlockLinear`` of the given modules
-routes its matmul through its tape (an instance ``forward``, removed on exit).
+routes its matmul through its tape (an instance ``forward``, as the fast forms are put in
+place, fast/__init__.py; the layer's own, plain or fast, is back on exit).
 
     with loop_weight_grads(layer_a, layer_b):
         for t in range(T):
@@ -23,6 +24,7 @@ routes its matmul through its tape (an instance ``forward``, removed on exit).
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import torch
 import torch.nn as nn
@@ -152,13 +154,17 @@ def loop_weight_grads(*modules: nn.Module, enabled: bool = True):
         return
     device = layers[0].weight.device.type
     dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else None
+    own = [vars(layer).get("forward") for layer in layers]  # a fast form in place, or None
     for layer in layers:
         layer.forward = _taped_forward(layer, WeightTape(layer.weight.to(dtype or layer.weight.dtype)))
     try:
         yield
     finally:
-        for layer in layers:
-            del layer.forward  # back to the class's forward
+        for layer, forward in zip(layers, own):
+            if forward is None:
+                del layer.forward  # back to the class's forward
+            else:
+                layer.forward = forward
 
 
 def loop_layers(rssm: RSSM) -> list[nn.Module]:
@@ -168,12 +174,13 @@ def loop_layers(rssm: RSSM) -> list[nn.Module]:
 
 def compiled(rssm: RSSM) -> bool:
     r"""Whether torch.compile runs part of the filtering loop: ``rssm.observe`` being traced,
-    a step method replaced on the instance (``rssm.core = torch.compile(rssm.core)``, as
-    ``Agent.compile_steps`` does) or a module compiled in place (``module.compile()``). The
+    a step method replaced on the instance by another than a fast form (``rssm.core =
+    torch.compile(rssm.core)``, as ``infra.compile.compile_agent`` does) or a module compiled in place (``module.compile()``). The
     tape is Python state written during the backward pass, which dynamo cannot trace, so the
     loop then runs plain."""
+    replaced = (vars(rssm).get(name) for name in ("obs_step", "core", "posterior_logits"))
     return (torch.compiler.is_compiling()
-            or any(name in vars(rssm) for name in ("obs_step", "core", "posterior_logits"))
+            or any(step is not None and not isinstance(step, functools.partial) for step in replaced)
             or any(getattr(m, "_compiled_call_impl", None) is not None for m in rssm.modules()))
 
 

@@ -1,8 +1,9 @@
-r"""Where a run computes: the ``--device`` choice, whether bf16 autocast pays on it, the seeds of
-the process's generators, and moving a batch there."""
+r"""Where a run computes: the ``--device`` choice, whether bf16 autocast pays on it, a word when
+the CPU's cores are already busy, the seeds of the process's generators, and moving a batch there."""
 
 from __future__ import annotations
 
+import os
 import random
 
 import numpy as np
@@ -66,6 +67,22 @@ def replay_device(device: torch.device, on_device: bool | None) -> torch.device:
     if on_device is None:
         on_device = device.type == "cuda"
     return device if on_device else torch.device("cpu")
+
+
+def busy_cores_note(threads: int, device: torch.device) -> str | None:
+    """A note for a CPU run at torch's default threads (one per core; ``threads`` 0 and no
+    ``OMP_NUM_THREADS``) started while other work already keeps a core busy (the 1-minute load
+    average): two runs side by side that way each took 2-3x as long as at one thread each. None
+    otherwise."""
+    cores = os.cpu_count() or 1
+    if device.type != "cpu" or threads or os.environ.get("OMP_NUM_THREADS") or cores < 2:
+        return None
+    load = os.getloadavg()[0]
+    if load < 1.0:
+        return None
+    return (f"note: the CPU is already busy (load {load:.1f} on {cores} cores) and this run takes a thread per "
+            f"core; for runs side by side give each OMP_NUM_THREADS=1 (or --threads <cores / runs>): two runs "
+            f"at the default each took 2-3x as long (docs/speed.md)")
 
 
 def seed_everything(seed: int) -> None:

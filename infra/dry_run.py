@@ -45,7 +45,7 @@ def dry_run(cfg, build_agent, open_envs) -> dict:
     times = []
     for _ in range(2):  # the first update includes one-time allocation (and compilation)
         start = time.perf_counter()
-        metrics, _, _ = agent.update(sample)
+        metrics = agent.update(sample).floats()  # floats(): the time includes the device's work
         times.append(time.perf_counter() - start)
     print(f"update time: first {times[0]:.2f} s, second {times[1]:.2f} s "
           f"(B={cfg.batch_size}, T={cfg.batch_length}, device {device}); loss {metrics['loss/total']:.3f}",

@@ -73,11 +73,13 @@ def report_model(cfg, agent) -> None:
     print(json.dumps(dataclasses.asdict(cfg)), file=sys.stderr)
     counts = agent.parameter_counts()
     print("parameters: " + ", ".join(f"{name} {count:,}" for name, count in counts.items()), file=sys.stderr)
-    ema = getattr(agent.world_model, "dreamerpro", None)
-    if ema is not None:
-        frozen = sum(p.numel() for m in (ema.ema_encoder, ema.ema_obs_proj) for p in m.parameters())
-        print(f"not trained: EMA encoder and projection {frozen:,} (targets), slow critic "
-              f"{sum(p.numel() for p in agent.behavior.slow_critic.parameters()):,}", file=sys.stderr)
+    untrained = {}  # what the optimiser never sees (the slow critic, a baseline's targets), by module
+    for name, param in agent.named_parameters():
+        if not param.requires_grad:
+            module = ".".join(name.split(".")[:2])  # behavior.slow_critic, world_model.<term's module>
+            untrained[module] = untrained.get(module, 0) + param.numel()
+    if untrained:
+        print("not trained: " + ", ".join(f"{name} {count:,}" for name, count in untrained.items()), file=sys.stderr)
 
 
 # ------------------------------------------------------------------------------- the run
@@ -263,17 +265,17 @@ class Run:
         self.logger.progress(p.step, int(self.agent.updates))
 
     # --------------------------------------------------------------------------- updates
-    def updated(self, result, sample: dict) -> bool:
-        """Book an update (``agent.UpdateResult``): True if its latents go back to the replay.
+    def updated(self, result, sample: dict) -> None:
+        """Book an update (``agent.UpdateResult``): skip counting and the train metrics.
 
-        With the replay in host memory the write-back reads the skip flag anyway (no device queue
-        to stall on a CPU; a GPU's latents are copied to the host for it): a skipped update
-        (non-finite loss or gradient) returns False, writes its ``opt/skipped`` record, and
-        ``max_skips`` in a row stop the run there. With the replay on the GPU nothing is read:
-        the latents of a skipped update are the stored ones (True), the consecutive skips are
-        counted on the device and read with the train metrics, which a run of ``max_skips`` (or
-        more) since the last read stops. Writes the train metrics every ``log_every`` frames
-        (the only updates whose metrics are copied to the host), with the collapse monitor.
+        With the replay in host memory the skip flag is read at every update (the write-back
+        copies the latents there anyway): a skipped update (non-finite loss or gradient) writes
+        its ``opt/skipped`` record, and ``max_skips`` in a row stop the run there. With the replay
+        on the GPU nothing is read: the consecutive skips are counted on the device and read with
+        the train metrics, which a run of ``max_skips`` (or more) since the last read stops. Writes
+        the train metrics every ``log_every`` frames (the only updates whose metrics are copied to
+        the host), with the collapse monitor. The result's latents are the replay's to write back
+        either way (a skipped update's are the stored ones).
         """
         p, agent = self.progress, self.agent
         if self._clock is not None:
@@ -281,14 +283,14 @@ class Run:
         logged, skips = p.step >= p.next_log, {}
         if self.replay.device.type == "cpu":
             if not self.skips.on_host(bool(result.finite), sample):
-                return False
+                return
         else:
             in_a_row = self.skips.on_device(result.finite, sample, read=logged)
             if logged:
                 p.skips_in_a_row = in_a_row
                 skips = {"opt/skips_in_a_row": in_a_row} if in_a_row else {}
         if logged:
-            metrics = result.metrics()  # one copy from the device for all of them
+            metrics = result.floats()  # one copy from the device for all of them
             ranks = agent.latent_ranks(self.to_device(sample))  # the collapse monitor, on this batch
             metrics["wm/feature_rank"] = ranks["feature"]
             if "projection" in ranks:
@@ -299,4 +301,3 @@ class Run:
             while p.next_log <= p.step:
                 p.next_log += self.cfg.log_every
             self.logger.progress(p.step, updates)  # the bar's update count
-        return True

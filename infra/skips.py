@@ -1,9 +1,9 @@
 r"""Updates skipped for a NaN/Inf loss or gradient: counted, and too many in a row stop the run.
 
-An update whose loss or gradient is not finite leaves no trace but the count (``agent.Agent.update``).
-``max_skips`` of them in a row stop the run with the offending batch saved and a word on which
+An update whose loss or gradient is not finite skips its optimiser step: the weights, LaProp's
+state and the update count stay as they were (``agent.Agent.update``). ``max_skips`` of them in a row stop the run with the offending batch saved and a word on which
 checkpoint to resume from. With the replay in host memory the flag of each update is read as it
-comes (the write-back needs it anyway); with the replay on the GPU the consecutive skips are
+comes (the write-back copies the latents there anyway); with the replay on the GPU the consecutive skips are
 counted on the device and read only with the train metrics, so that no update waits on the host.
 """
 

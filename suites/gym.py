@@ -67,8 +67,10 @@ def check_name(task: str):
         except ModuleNotFoundError as exc:
             missing = exc.name or module
             via = "" if missing == module else f" (imported by {module!r})"
+            own = "" if via else (f", or for a module of your own put the folder that holds {missing}.py on the "
+                                  f"path (PYTHONPATH=path/to/folder python train.py ...)")
             raise ValueError(f"{task}: module {missing!r}{via} is not installed: install the "
-                             f"package that provides {missing!r}") from None
+                             f"package that provides {missing!r}{own}") from None
     spec = gymnasium.registry.get(env_id)
     if spec is None:
         close = difflib.get_close_matches(env_id, list(gymnasium.registry), n=3, cutoff=0.6)
@@ -81,11 +83,15 @@ def check_name(task: str):
 
 
 def hint(task: str) -> str:
-    """``"did you mean gym:<task>? "`` when a task name without the prefix is a gymnasium id,
-    else "" (for the unknown-task error of ``envs.check_task``)."""
+    """``"did you mean gym:<task>? "`` when a task name without the prefix is a gymnasium id or
+    reads as ``<module>:<EnvId>``, else "" (for the unknown-task error of ``envs.check_task``)."""
     import gymnasium
 
-    return f"did you mean {PREFIX}{task}? " if task in gymnasium.registry else ""
+    if task in gymnasium.registry:
+        return f"did you mean {PREFIX}{task}? "
+    if task.count(":") == 1 and all(task.split(":")):  # <module>:<EnvId>, the prefix left out
+        return f"did you mean {PREFIX}{task} (gym:<module>:<EnvId>)? "
+    return ""
 
 
 def make(task: str, seed: int, obs: str = "pixels", size=(64, 64), action_repeat: int = 2,
@@ -114,7 +120,8 @@ def _vector_size(space, where: str) -> int:
         return int(np.prod(space.shape, dtype=np.int64))
     shape = f" of shape {space.shape} and dtype {space.dtype}" if isinstance(space, spaces.Box) else ""
     raise ValueError(f"{where}: observation space {type(space).__name__}{shape} is not supported "
-                     "(images are (H, W, 3) uint8 Boxes, vectors other Boxes or Discrete, and a Dict holds these)")
+                     "(images are (H, W, 3) uint8 Boxes, vectors other Boxes or Discrete, and a Dict holds these; "
+                     "docs/own_env.md shows a wrapper that turns a Tuple into a Dict)")
 
 
 class GymEnv:

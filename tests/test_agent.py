@@ -66,7 +66,8 @@ def test_smoke_one_update_at_debug_size():
     replay = random_replay(agent)
     sample = replay.sample(B, T)
     before = snapshot(agent)
-    metrics, stoch, deter = agent.update(sample)
+    result = agent.update(sample)
+    metrics, stoch, deter = result.floats(), result.stoch, result.deter
     assert int(agent.updates) == 1 and int(agent.skipped) == 0
     assert metrics["opt/finite"] == 1.0
     assert all(math.isfinite(v) for v in metrics.values()), {k: v for k, v in metrics.items() if not math.isfinite(v)}
@@ -121,7 +122,7 @@ def test_nan_reward_skips_the_step():
     sample["reward"] = sample["reward"].clone()
     sample["reward"][1, 3] = float("nan")  # a data position (position 0 is context only)
     before = snapshot(agent)
-    metrics, _, _ = agent.update(sample)
+    metrics = agent.update(sample).floats()
     assert int(agent.skipped) == 1 and int(agent.updates) == 0
     assert metrics["opt/finite"] == 0.0
     assert all(torch.equal(b, p) for b, p in zip(before, agent.trained)), "weights unchanged"
@@ -140,17 +141,18 @@ def test_nan_gradient_skips_the_step():
     before = snapshot(agent)
     weight = agent.behavior.actor.net[0][0].weight
     handle = weight.register_hook(lambda grad: torch.full_like(grad, float("nan")))
-    metrics, _, _ = agent.update(replay.sample(B, T))
+    metrics = agent.update(replay.sample(B, T)).floats()
     handle.remove()
     assert int(agent.skipped) == 1 and int(agent.updates) == 0 and metrics["opt/finite"] == 0.0
     assert all(torch.equal(b, p) for b, p in zip(before, agent.trained))
 
 
 @pytest.mark.parametrize("rep_loss", ["r2", "dreamerpro"])
-def test_a_skipped_update_leaves_every_state_but_the_skip_count(rep_loss):
-    """After a clean update, an update with a NaN reward changes nothing but ``skipped``: not the
-    weights, the slow critic, the return scale, the optimiser's moments, nor DreamerPro's
-    prototypes, EMA encoder and projection and their update count (which move before the losses)."""
+def test_a_skipped_update_keeps_the_weights_and_optimiser_and_moves_only_what_precedes_the_losses(rep_loss):
+    """After two clean updates, an update with a NaN reward skips its LaProp step: the weights, the
+    optimiser's state and the update count stay; ``skipped`` counts it. What the official code moves
+    before the losses moves as in any update: the slow critic by one mix towards the (unchanged)
+    critic, the return scale's EMAs, DreamerPro's prototypes, EMA targets and their count."""
     torch.manual_seed(0)
     agent = Agent(OBS, A, model={**DEBUG, "representation": representation_term(rep_loss)})
     replay = random_replay(agent)
@@ -162,15 +164,22 @@ def test_a_skipped_update_leaves_every_state_but_the_skip_count(rep_loss):
     sample = replay.sample(B, T)
     sample["reward"] = sample["reward"].clone()
     sample["reward"][0, 2] = float("nan")
-    metrics, _, _ = agent.update(sample)
-    assert metrics["opt/finite"] == 0.0
+    result = agent.update(sample)
+    assert result.floats()["opt/finite"] == 0.0 and not bool(result.finite)
     after = agent.state_dict()
-    changed = [name for name in before if not torch.equal(before[name], after[name])]
-    assert changed == ["skipped"], changed
+    changed = {name for name in before if not torch.equal(before[name], after[name])}
+    moving = ("skipped", "behavior.slow_critic.", "behavior.ret_norm.", "world_model.dreamerpro.prototypes",
+              "world_model.dreamerpro.ema_")
+    assert "skipped" in changed and all(name.startswith(moving) for name in changed), sorted(changed)
+    assert int(agent.updates) == 2 and int(agent.skipped) == 1
+    for name, critic in agent.behavior.critic.named_parameters():  # one mix, θ' ← θ' + 0.02 (θ − θ')
+        assert torch.equal(after[f"behavior.slow_critic.{name}"],
+                           before[f"behavior.slow_critic.{name}"].lerp(critic.detach(), 0.02)), name
     if rep_loss == "dreamerpro":
-        assert any("ema_encoder" in name for name in before) and int(after["world_model.dreamerpro.ema_updates"]) == 2
+        assert any("ema_encoder" in name for name in changed) and int(after["world_model.dreamerpro.ema_updates"]) == 3
     assert all(torch.equal(torch.as_tensor(value), torch.as_tensor(agent.optimizer.state[key][k]))
                for key, state in optimizer_before.items() for k, value in state.items())
+    assert torch.equal(result.stoch, sample["stoch"][:, 1:]) and torch.equal(result.deter, sample["deter"][:, 1:])
 
 
 def act_inputs(agent, num=3, seed=2):
@@ -178,6 +187,32 @@ def act_inputs(agent, num=3, seed=2):
     obs = {"image": torch.randint(0, 256, (num, 64, 64, 3), dtype=torch.uint8, generator=gen),
            "is_first": torch.tensor([True] * num)}
     return obs, agent.initial_state(num)
+
+
+@pytest.mark.parametrize("form", ["plain", "fast"])
+def test_the_optimiser_steps_at_the_warm_up_rate_of_the_completed_updates(form):
+    """η_k = lr · min(1, (k + 1)/warmup) reaches LaProp: the first step moves every weight with a
+    gradient by exactly η_0 (LaProp's first step is η · sign(g), bias-corrected, ε ≈ 0), and
+    ``opt/lr`` is η_k of the completed updates k, a skipped update taking no k."""
+    import fast
+    lr, warmup = 1e-3, 3
+    agent = make_agent(lr=lr, warmup=warmup)
+    replay = random_replay(agent)
+    with fast.applied_to(agent, form == "fast"):
+        before = snapshot(agent)
+        assert agent.update(replay.sample(B, T)).floats()["opt/lr"] == pytest.approx(lr / warmup, rel=1e-12)
+        moved = [(after - first).abs() for first, after in zip(before, snapshot(agent))]
+        steps = torch.cat([step[step > 0] for step in moved])
+        assert steps.numel() > 0.5 * sum(step.numel() for step in moved)  # most weights get a gradient
+        torch.testing.assert_close(steps, torch.full_like(steps, lr / warmup), rtol=1e-4, atol=0)
+        bad = replay.sample(B, T)
+        bad["reward"][0, 2] = float("nan")
+        rates = [agent.update(replay.sample(B, T)).floats()["opt/lr"],
+                 agent.update(bad).floats()["opt/lr"],  # skipped: k stays 2
+                 agent.update(replay.sample(B, T)).floats()["opt/lr"],
+                 agent.update(replay.sample(B, T)).floats()["opt/lr"]]
+    assert rates == pytest.approx([2 * lr / warmup, lr, lr, lr], rel=1e-12)
+    assert int(agent.updates) == 4 and int(agent.skipped) == 1
 
 
 def test_act_shapes_and_greedy_mode():
@@ -223,7 +258,8 @@ def test_act_discrete_gives_one_hot_actions():
 def test_smoke_update_under_bf16_autocast():
     agent = make_agent(amp=True)
     replay = random_replay(agent)
-    metrics, stoch, deter = agent.update(replay.sample(B, T))
+    result = agent.update(replay.sample(B, T))
+    metrics, stoch, deter = result.floats(), result.stoch, result.deter
     assert metrics["opt/finite"] == 1.0 and int(agent.updates) == 1
     assert all(p.dtype == torch.float32 for p in agent.parameters())
 
@@ -252,7 +288,7 @@ def test_baseline_agents_update_with_their_own_loss_terms(rep_loss):
     sample = replay.sample(B, T)
     before = snapshot(agent)
     prototypes = agent.world_model.dreamerpro.prototypes.detach().clone() if rep_loss == "dreamerpro" else None
-    metrics, _, _ = agent.update(sample)
+    metrics = agent.update(sample).floats()
     expected = {"dreamer": {"image"}, "infonce": {"infonce"}, "dreamerpro": {"swav", "temp", "norm"}}[rep_loss]
     assert expected <= set(agent.scales) and "r2" not in agent.scales
     assert all(math.isfinite(metrics[f"loss/{name}"]) for name in agent.scales)

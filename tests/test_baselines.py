@@ -98,7 +98,7 @@ def test_decoder_term_equals_the_squared_errors_written_out():
     agent = agent_of({**PIXELS, **STATE}, "dreamer")
     wm = agent.world_model
     batch, post, feat, embed, context = forward(agent, sample({**PIXELS, **STATE}))
-    losses, metrics = wm.term(wm, batch, post, feat, embed, context)
+    losses, metrics = wm.term(batch, post, feat, embed, context)
     recon = wm.decoder(post["stoch"].flatten(-2), post["deter"])
     pred = wm.state_decoder(feat)
     image = state = 0.0
@@ -115,7 +115,7 @@ def test_infonce_term_is_infonce_of_the_projection():
     agent = agent_of(PIXELS, "infonce")
     wm = agent.world_model
     batch, post, feat, embed, context = forward(agent, sample(PIXELS))
-    losses, metrics = wm.term(wm, batch, post, feat, embed, context)
+    losses, metrics = wm.term(batch, post, feat, embed, context)
     expected, _ = infonce_loss(wm.projector(feat.reshape(B * T, -1)), embed.reshape(B * T, -1))
     assert torch.equal(losses["infonce"], expected) and set(metrics) == {"accuracy", "positive_logit"}
 
@@ -125,7 +125,7 @@ def test_dreamerpro_term_filters_the_two_views_from_the_context():
     wm = agent.world_model
     batch, post, feat, embed, (stoch0, deter0) = forward(agent, sample(PIXELS))
     torch.manual_seed(4)
-    losses, _ = wm.term(wm, batch, post, feat, embed, (stoch0, deter0))
+    losses, _ = wm.term(batch, post, feat, embed, (stoch0, deter0))
     torch.manual_seed(4)  # the same shifts and posterior samples, written out
     views = wm.dreamerpro.augment({k: batch[k] for k in ("image", "prev_action", "is_first")})
     embed_aug = wm.encoder(views)
@@ -147,39 +147,33 @@ def test_every_term_has_what_the_protocol_names(rep_loss):
 
 # ------------------------------------------------------------------------------ the seam
 class SpyTerm(InfoNCETerm):
-    """InfoNCE with a record of the hooks' calls and the gradient seen after the backward pass."""
+    """InfoNCE with a record of its calls."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        self.calls = []
-
-    def before_losses(self, world_model):
-        self.calls.append("before_losses")
-        return "saved"
+        self.calls = 0
 
     def __call__(self, *args):
-        self.calls.append("losses")
+        self.calls += 1
         return super().__call__(*args)
 
-    def after_backward(self):
-        grad = self.projector.linear.weight.grad
-        self.calls.append("after_backward" if grad is not None and grad.abs().sum() > 0 else "no gradient")
 
-    def undo(self, saved):
-        self.calls.append(f"undo {saved}")
-
-
-def test_the_agent_calls_the_hooks_in_the_update_order():
+def test_the_seam_is_the_terms_losses_scales_and_modules_called_once_per_update():
+    """The agent asks a term for nothing but its losses (once per update, a skipped one too), their
+    scales and its modules; its gradient reaches its modules through the one optimiser."""
     torch.manual_seed(0)
     agent = Agent(PIXELS, A, model={**SIZES, "representation": SpyTerm})
     term = agent.world_model.term
+    before = term.projector.linear.weight.detach().clone()
     agent.update(sample(PIXELS))
-    assert term.calls == ["before_losses", "losses", "after_backward"]
+    assert term.calls == 1 and not torch.equal(before, term.projector.linear.weight)
     bad = sample(PIXELS, seed=1)
     bad["reward"][0, 2] = float("nan")
-    term.calls.clear()
-    metrics, _, _ = agent.update(bad)
-    assert metrics["opt/finite"] == 0.0 and term.calls == ["before_losses", "losses", "after_backward", "undo saved"]
+    metrics = agent.update(bad).floats()
+    assert metrics["opt/finite"] == 0.0 and term.calls == 2
+    assert set(agent.scales) >= set(term.scales) and "r2" not in agent.scales
+    trained = {id(p) for p in agent.trained}
+    assert all(id(p) in trained for module in term.parameter_groups().values() for p in module.parameters())
 
 
 def test_the_terms_modules_keep_the_checkpoint_names():

@@ -268,7 +268,8 @@ def test_restored_agent_and_replay_continue_bit_exactly(tmp_path):
         replay.add({**obs, "action": action, "stoch": state[0], "deter": state[1]})
     for _ in range(2):
         sample = replay.sample(cfg.batch_size, cfg.batch_length)
-        metrics, stoch, deter = agent.update(sample)
+        result = agent.update(sample)
+        metrics, stoch, deter = result.floats(), result.stoch, result.deter
         replay.write_latents(sample, stoch, deter)
     checkpoint.write(tmp_path, agent, replay, {"step": 60}, {"task": cfg.task}, tmp_path / "metrics.jsonl")
 
@@ -291,7 +292,7 @@ def test_restored_agent_and_replay_continue_bit_exactly(tmp_path):
     for model, memory in ((agent, replay), (other, other_replay)):
         checkpoint.set_rng_state(saved["rng"])
         sample = memory.sample(cfg.batch_size, cfg.batch_length)
-        metrics, _, _ = model.update(sample)
+        metrics = model.update(sample).floats()
         results.append((sample, metrics, model.state_dict()))
     (sample_a, metrics_a, weights_a), (sample_b, metrics_b, weights_b) = results
     assert all(torch.equal(sample_a[name], sample_b[name]) for name in sample_a)

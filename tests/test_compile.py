@@ -35,7 +35,7 @@ def run_updates(agent, samples):
     out = []
     for index, sample in enumerate(samples):
         torch.manual_seed(100 + index)  # the same Gumbel and action noise for both agents
-        metrics, _, _ = agent.update(sample)
+        metrics = agent.update(sample).floats()
         out.append(metrics)
     return out
 

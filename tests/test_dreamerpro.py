@@ -247,14 +247,14 @@ def test_ema_copies_first_then_mixes_005():
 
 
 def one_update(encoder, head, optimizer):
-    """The order of one agent update: EMA step, losses, backward, zero the frozen gradient, step."""
+    """The order of one agent update: EMA step, losses (the frozen prototypes take a zero
+    gradient there), backward, step."""
     head.update_ema_(encoder)
     obs_aug = head.augment(tiny_batch())
     embed_aug = encoder(obs_aug)
     losses, metrics = head.losses(obs_aug, embed_aug, torch.randn(*embed_aug.shape[:2], 7))
     optimizer.zero_grad(set_to_none=True)
     sum(losses.values()).backward()
-    head.zero_frozen_prototype_grad_()
     grad = head.prototypes.grad.clone()
     before = head.prototypes.detach().clone()
     optimizer.step()

@@ -133,7 +133,7 @@ def test_fast_laprop_step_keeps_the_optimizer_step_hooks():
     opt.register_step_post_hook(lambda *args: calls.append("post"))
     param.grad = torch.ones(3)
     with fast.applied_to(opt, True):
-        assert type(opt).step is fast.laprop.step
+        assert opt.step.func is fast.laprop.step and fast.applied(opt) == ["LaProp.step"]
         opt.step()
     with fast.applied_to(opt, False):
         opt.step()
@@ -232,7 +232,7 @@ def test_fast_linear_equals_f_linear_values_and_gradients_float64(shape, bias, s
     runs = []
     for flag in (False, True):
         with fast.applied_to(layer, flag):
-            assert (type(layer).forward is fast_linear.forward) == flag
+            assert (fast.applied(layer) == ["Linear.forward"]) == flag and type(layer) is nn.Linear
             out = layer(x)
             params = [x, *layer.parameters()]
             runs.append((out, torch.autograd.grad((out * cotangent).sum(), params)))
@@ -260,7 +260,8 @@ def test_fast_linear_transposed_weight_follows_in_place_changes_and_new_weights(
         torch.save(layer, buffer)  # and the layer still pickles whole, in its fast form
         buffer.seek(0)
         loaded = torch.load(buffer, weights_only=False)
-    assert type(loaded).forward is fast_linear.forward and type(layer) is nn.Linear
+    assert fast.applied(loaded) == ["Linear.forward"] and loaded.forward.args == (loaded,)
+    assert type(loaded) is type(layer) is nn.Linear and fast.applied(layer) == []
     torch.testing.assert_close(loaded(x), F.linear(x, layer.weight, layer.bias))
 
 
@@ -326,13 +327,11 @@ def test_fast_twohot_mean_equals_plain_float64():
     bins = distributions.symexp_bins(255).double()
     logits = torch.randn(6, 5, 255, dtype=torch.float64) * 4
     logits[0] = 0.0  # uniform: the mean is exactly 0 by symmetry; pairs must cancel first
-    dist = distributions.TwoHot(logits, bins)
-    dist.logits = logits  # TwoHot casts to float32; keep float64 for the comparison
-    plain = dist.mean()
-    with fast.applied_to(dist):
-        fast_mean = dist.mean()
-    torch.testing.assert_close(fast_mean, plain, rtol=1e-12, atol=1e-9)
-    assert fast_mean[0].abs().max() < 1e-3 and plain.abs().max() > 1.0
+    plain, symmetric = distributions.TwoHot(logits, bins), fast_twohot.SymmetricTwoHot(logits, bins)
+    plain.logits = symmetric.logits = logits  # TwoHot casts to float32; keep float64 for the comparison
+    fast_mean = symmetric.mean()
+    torch.testing.assert_close(fast_mean, plain.mean(), rtol=1e-12, atol=1e-9)
+    assert fast_mean[0].abs().max() < 1e-3 and plain.mean().abs().max() > 1.0
 
 
 def test_fast_twohot_mean_float32_and_its_gradient():
@@ -340,20 +339,26 @@ def test_fast_twohot_mean_float32_and_its_gradient():
     bins = distributions.symexp_bins(255)
     logits = (torch.randn(4, 255) * 3).requires_grad_(True)
     runs = []
-    for flag in (False, True):
-        with fast.applied_to(distributions.TwoHot(logits, bins), flag) as dist:
-            mean = dist.mean()
-            runs.append((mean, torch.autograd.grad(mean.sum(), logits)[0]))
+    for dist in (distributions.TwoHot(logits, bins), fast_twohot.SymmetricTwoHot(logits, bins)):
+        mean = dist.mean()
+        runs.append((mean, torch.autograd.grad(mean.sum(), logits)[0]))
     torch.testing.assert_close(runs[1][0], runs[0][0], rtol=1e-5, atol=1e-3)
     torch.testing.assert_close(runs[1][1], runs[0][1], rtol=1e-5, atol=1e-3)
 
 
-def test_fast_twohot_mean_takes_the_plain_form_for_bins_that_are_not_symmetric():
+def test_fast_twohot_makers_give_the_fast_mean_only_for_symmetric_bins():
+    """The fast ``WorldModel.reward_dist`` makes a ``SymmetricTwoHot`` over symmetric bins and the
+    plain ``TwoHot`` otherwise, rechecked when the bins change in place."""
+    import types
+    logits = torch.randn(3, 9)
     bins = torch.linspace(-1.0, 3.0, 9)
     assert not fast_twohot.symmetric(bins) and fast_twohot.symmetric(distributions.symexp_bins(255))
-    logits = torch.randn(3, 9)
-    plain = distributions.TwoHot(logits, bins).mean()
-    assert torch.equal(fast.apply(distributions.TwoHot(logits, bins)).mean(), plain)
+    owner = types.SimpleNamespace(bins=bins, reward=lambda feat: logits)
+    dist = fast_twohot.reward_dist(owner, None)
+    assert type(dist) is distributions.TwoHot
+    assert torch.equal(dist.mean(), distributions.TwoHot(logits, bins).mean())
+    bins.copy_(torch.linspace(-2.0, 2.0, 9))  # symmetric now, the same tensor
+    assert type(fast_twohot.reward_dist(owner, None)) is fast_twohot.SymmetricTwoHot
 
 
 # ------------------------------------------------------------ DreamerPro's unshifted views

@@ -1,8 +1,9 @@
-"""Where the fast forms act (fast/__init__.py): on the agent, module, optimiser or distribution they
-are applied to, never on torch's or the project's classes, and nothing at import. (Each form's
+"""Where the fast forms act (fast/__init__.py): as attributes of the instances of the agent, module
+or optimiser they are applied to, never on torch's or the project's classes, and nothing at import. (Each form's
 values and gradients against its plain form: test_fast*.py.)"""
 
 import copy
+import functools
 import io
 import json
 import os
@@ -34,7 +35,7 @@ def table_classes() -> set:
     nn.Module, nn.Linear and torch.optim.Optimizer."""
     classes = {nn.Module, nn.Linear, torch.optim.Optimizer}
     for form in fast.FORMS:
-        classes |= {form.owner, *(maker for maker, _ in form.made_by)}
+        classes |= {form.owner, *(maker for maker, _, _ in form.made_by)}
     return classes
 
 
@@ -68,75 +69,104 @@ def targets(agent) -> list:
     return [*agent.modules(), agent.optimizer]
 
 
+def instance_forms(target) -> dict:
+    """{attribute: function} of every fast form set on ``target`` itself (``functools.partial(function, target)``)."""
+    return {name: value.func for name, value in vars(target).items()
+            if isinstance(value, functools.partial) and value.args == (target,)}
+
+
+def expected_forms(target, chosen) -> dict:
+    """{attribute: function} that the forms named in ``chosen`` set on ``target``: those whose class,
+    with its own deciding method, ``target`` is an instance of."""
+    return {attribute: function for form in fast.FORMS if form.name in chosen
+            for cls, method, attribute, function in form.methods()
+            if isinstance(target, cls) and getattr(type(target), method) is getattr(cls, method)}
+
+
 def test_speeding_up_one_agent_leaves_the_other_agent_a_foreign_layer_and_every_class_alone():
     other = train.build_agent(train.parse_args([*STATE, "--no-fast"]), STATE_SPACE, 6, torch.device("cpu"))
     foreign = nn.Linear(4, 3)
-    other_types = [type(target) for target in targets(other)]
     before = class_attributes()
     sped = train.build_agent(train.parse_args(STATE), STATE_SPACE, 6, torch.device("cpu"))  # --fast, the default
     assert fast.applied(sped) == reached("r2") and fast.applied(other) == []
-    assert type(sped.optimizer) is not optim.LaProp and isinstance(sped.optimizer, optim.LaProp)
+    assert type(sped.optimizer) is optim.LaProp and instance_forms(sped.optimizer) == {
+        "step": fast.laprop.step, "state_dict": fast.laprop.state_dict, "load_state_dict": fast.laprop.load_state_dict}
     feat = torch.randn(2, sped.world_model.rssm.feat_size)
-    assert type(sped.world_model.reward_dist(feat)).mean is fast.twohot.mean
+    assert type(sped.world_model.reward_dist(feat)) is fast.twohot.SymmetricTwoHot
     sped.act({"state": torch.randn(1, 24), "is_first": torch.ones(1, dtype=torch.bool)}, sped.initial_state(1))
     assert changed(before, class_attributes()) == []
     assert nn.Linear.forward is fast.linear._plain and vars(optim.LaProp)["step"] is before[optim.LaProp]["step"]
-    assert [type(target) for target in targets(other)] == other_types and type(other.optimizer) is optim.LaProp
-    assert type(foreign) is nn.Linear and type(other.world_model.reward_dist(feat)) is distributions.TwoHot
+    assert all(instance_forms(target) == {} for target in [*targets(other), foreign])
+    assert type(other.world_model.reward_dist(feat)) is distributions.TwoHot
 
 
 @pytest.mark.parametrize("rep_loss", ["r2", "dreamer", "dreamerpro"])
-def test_apply_gives_each_instance_a_fast_subclass_and_enabled_false_the_plain_class_back(rep_loss):
+def test_apply_sets_each_form_on_its_instances_and_enabled_false_takes_it_off(rep_loss):
     agent = agent_of(rep_loss)
-    plain = {id(target): type(target) for target in targets(agent)}
+    plain = [type(target) for target in targets(agent)]
     state = agent.state_dict()
     assert fast.apply(agent) is agent and fast.applied(agent) == reached(rep_loss)
     for target in targets(agent):
-        for form in fast.FORMS:
-            if isinstance(target, form.owner):  # the subclass overrides the method with the fast form
-                assert vars(type(target))[form.attribute] is form.fast, form.name
-                assert type(target).__bases__ == (plain[id(target)],)
+        assert instance_forms(target) == expected_forms(target, fast.names()), type(target).__name__
+    assert [type(target) for target in targets(agent)] == plain  # no class made or swapped in
+    assert instance_forms(agent)["update"] is fast.update.update
     assert agent.state_dict().keys() == state.keys()  # no parameter or buffer added: checkpoints are alike
     assert all(torch.equal(value, state[name]) for name, value in agent.state_dict().items())
     fast.apply(agent, enabled=False)
-    assert all(type(target) is plain[id(target)] for target in targets(agent)) and fast.applied(agent) == []
+    assert all(instance_forms(target) == {} for target in targets(agent)) and fast.applied(agent) == []
+
+
+def test_a_subclass_that_overrides_the_method_keeps_its_own():
+    class Doubled(nn.Linear):
+        def forward(self, x):
+            return 2 * super().forward(x)
+
+    model = nn.Sequential(nn.Linear(3, 3), Doubled(3, 3))
+    fast.apply(model)
+    assert instance_forms(model[0]) == {"forward": fast.linear.forward} and instance_forms(model[1]) == {}
 
 
 def test_skip_leaves_the_named_forms_plain_and_bad_input_is_one_error():
     agent = agent_of()
     fast.apply(agent, skip=("Linear.forward", "RSSM.core"))
     model = agent.world_model.rssm
-    assert type(model).core is vars(rssm.RSSM)["core"] and type(model).observe is fast.weight_tape.observe
-    assert all(type(m) is nn.Linear for m in agent.modules() if isinstance(m, nn.Linear))
+    assert instance_forms(model) == {"observe": fast.weight_tape.observe}
+    assert all(instance_forms(m) == {} for m in agent.modules() if isinstance(m, nn.Linear))
     assert fast.applied(agent) == [name for name in reached("r2") if name not in ("Linear.forward", "RSSM.core")]
     fast.apply(agent)  # again, without the skips
-    assert type(model).core is fast.gru.core and fast.applied(agent) == reached("r2")
+    assert instance_forms(model) == {"observe": fast.weight_tape.observe, "core": fast.gru.core}
+    assert fast.applied(agent) == reached("r2")
     with pytest.raises(ValueError, match="Linear.forwrd"):
         fast.apply(agent, skip=("Linear.forwrd",))
+    with pytest.raises(ValueError, match="Agent.update needs LaProp.step"):
+        fast.apply(agent, skip=("LaProp.step",))  # the device-side update steps LaProp's fast form
+    assert fast.applied(agent) == reached("r2")  # a refused call changes nothing
     with pytest.raises(TypeError, match="not int"):
         fast.apply(3)
 
 
 def test_applied_to_puts_every_instance_back_as_it_was_even_on_error():
     agent = fast.apply(agent_of(), skip=("RSSM.core",))
-    before = [type(target) for target in targets(agent)]
+    before = [instance_forms(target) for target in targets(agent)]
     with pytest.raises(RuntimeError, match="boom"):
         with fast.applied_to(agent, False) as same:
             assert same is agent and fast.applied(agent) == []
             raise RuntimeError("boom")
-    assert [type(target) for target in targets(agent)] == before
+    assert [instance_forms(target) for target in targets(agent)] == before
 
 
-def test_checkpoints_copies_and_pickles_move_between_the_forms():
-    """State dicts are the same in both forms (loaded either way, weights only); a copy or a
-    pickle of a sped-up agent keeps its forms; one update of each gives the same state-dict keys."""
+def test_checkpoints_move_between_the_forms_and_a_copy_takes_them_back_from_apply():
+    """State dicts are the same in both forms (loaded either way, weights only). A deep copy or a
+    pickle of a sped-up agent keeps its modules' forms, bound to the copy; torch pickles an
+    optimiser as its state and groups alone, so the copy's LaProp is plain (and steps its device
+    counters right), its fast update says what to do, and ``fast.apply`` puts every form back."""
     torch.manual_seed(0)
     plain = agent_of()
     sped = fast.apply(copy.deepcopy(plain))
-    assert fast.applied(copy.deepcopy(sped)) == fast.applied(sped) == reached("r2")
     sample = random_replay(plain).sample(B, T)
     for agent in (plain, sped):
         agent.update(sample)
+    assert plain.optimizer.state_dict()["state"].keys() == sped.optimizer.state_dict()["state"].keys()
     for source, target in ((sped, plain), (plain, sped)):
         buffer = io.BytesIO()
         torch.save({"agent": source.state_dict(), "optimizer": source.optimizer.state_dict()}, buffer)
@@ -147,7 +177,20 @@ def test_checkpoints_copies_and_pickles_move_between_the_forms():
     buffer = io.BytesIO()
     torch.save(sped, buffer)
     buffer.seek(0)
-    assert fast.applied(torch.load(buffer, weights_only=False)) == reached("r2")
+    for copied in (copy.deepcopy(sped), torch.load(buffer, weights_only=False)):
+        assert fast.applied(copied) == [name for name in reached("r2") if name != "LaProp.step"]
+        assert copied.update.args == (copied,) and instance_forms(copied.optimizer) == {}
+        with pytest.raises(RuntimeError, match=r"call fast.apply\(agent\) on it"):
+            copied.update(sample)
+        assert fast.applied(fast.apply(copied)) == reached("r2")
+    # The plain step on the fast form's shared device counters: each tensor's own t and L_t.
+    copied = copy.deepcopy(sped)
+    counters = {id(state["step"]) for state in copied.optimizer.state.values()}
+    assert len(counters) == 1 and torch.is_tensor(next(iter(copied.optimizer.state.values()))["step"])
+    for p in copied.trained:
+        p.grad = torch.ones_like(p)
+    copied.optimizer.step()
+    assert {float(state["step"]) for state in copied.optimizer.state.values()} == {2.0}
 
 
 def test_a_dry_run_gets_the_forms_of_its_config_and_the_process_keeps_its_classes(monkeypatch):

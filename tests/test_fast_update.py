@@ -6,6 +6,7 @@ import torch
 
 import agent as agent_module
 import fast
+import fast.update as fast_update_module
 from agent import Agent
 from baselines import representation_term
 from test_agent import DEBUG, OBS, A, B, T, random_replay
@@ -31,12 +32,15 @@ def test_fast_and_plain_updates_agree_in_float64(rep_loss, extra, monkeypatch):
         grads.append([p.grad.clone() for p in params])
         return real_clip(params, *args)
 
-    monkeypatch.setattr(agent_module, "clip_grad_agc_", recording_clip)
+    for module in (agent_module, fast_update_module):  # the plain and the device-side update
+        monkeypatch.setattr(module, "clip_grad_agc_", recording_clip)
     results = []
     for agent, flag in zip(agents, (True, False)):
         with fast.applied_to(agent, flag):
             torch.manual_seed(1)  # the same Gumbel and action noise
-            results.append(agent.update(sample))
+            result = agent.update(sample)
+            results.append((result.floats(), result.stoch, result.deter))
+    assert len(grads) == 2  # each update recorded its gradients once
     (fast_metrics, fast_stoch, fast_deter), (plain_metrics, plain_stoch, plain_deter) = results
     for name in fast_metrics:
         if name.startswith("loss/"):

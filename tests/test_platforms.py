@@ -242,3 +242,20 @@ def test_help_says_what_auto_picks(capsys):
         train.parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "auto (CUDA when a GPU is visible, else cpu; never mps)" in text and "cuda:N or mps" in text
+
+
+def test_a_busy_cpu_gets_a_note_on_the_threads_only_at_the_default(monkeypatch):
+    cpu = torch.device("cpu")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(device_module.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(device_module.os, "getloadavg", lambda: (1.3, 0.5, 0.2))  # another run beside it
+    note = device_module.busy_cores_note(0, cpu)
+    assert note.startswith("note: ") and "load 1.3 on 2 cores" in note and "OMP_NUM_THREADS=1" in note
+    assert "\n" not in note
+    assert device_module.busy_cores_note(1, cpu) is None  # --threads chosen
+    assert device_module.busy_cores_note(0, torch.device("meta")) is None  # not a CPU run
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert device_module.busy_cores_note(0, cpu) is None  # threads chosen through the environment
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    monkeypatch.setattr(device_module.os, "getloadavg", lambda: (0.4, 0.5, 0.2))  # idle
+    assert device_module.busy_cores_note(0, cpu) is None

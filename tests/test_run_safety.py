@@ -455,7 +455,10 @@ def test_a_replay_chunk_that_cannot_be_written_is_one_line(tmp_path, monkeypatch
 
 
 # ------------------------------------------------------------------------------ the slow critic
-def test_a_skipped_update_leaves_the_slow_critic_as_it_was(tmp_path):
+def test_a_skipped_update_keeps_the_critic_and_moves_the_slow_critic_before_the_losses(tmp_path):
+    """The slow critic's EMA step comes before the losses (the official order), so a skipped
+    update has taken it: θ' ← 0.02 θ + 0.98 θ' with the critic θ it kept; the weights, the
+    optimiser state and the update count stay as they were."""
     cfg = tiny_config(tmp_path, 100, batch_size=3, batch_length=6)
     obs_space = {"image": ((16, 16, 3), np.dtype(np.uint8))}
     torch.manual_seed(0)
@@ -471,13 +474,22 @@ def test_a_skipped_update_leaves_the_slow_critic_as_it_was(tmp_path):
                "is_last": torch.tensor([False]), "is_terminal": torch.tensor([False])}
         action, state = agent.act(obs, state)
         replay.add({**obs, "action": action, "stoch": state[0], "deter": state[1]})
-    slow = lambda: [p.clone() for p in agent.behavior.slow_critic.parameters()]  # noqa: E731
-    before = slow()
+    params = lambda module: [p.detach().clone() for p in module.parameters()]  # noqa: E731
+    slow_before, critic_before = params(agent.behavior.slow_critic), params(agent.behavior.critic)
+    moments_before = {i: {k: v.clone() for k, v in m.items()} for i, m in agent.optimizer.state_dict()["state"].items()}
     sample = replay.sample(cfg.batch_size, cfg.batch_length)
     bad = {**sample, "reward": torch.full_like(sample["reward"], float("nan"))}
-    metrics, _, _ = agent.update(bad)
-    assert metrics["opt/finite"] == 0.0 and int(agent.skipped) == 1
-    assert all(torch.equal(a, b) for a, b in zip(before, slow()))
-    metrics, _, _ = agent.update(sample)
-    assert metrics["opt/finite"] == 1.0
-    assert not all(torch.equal(a, b) for a, b in zip(before, slow()))  # a good update moves it
+    metrics = agent.update(bad).floats()
+    assert metrics["opt/finite"] == 0.0 and int(agent.skipped) == 1 and int(agent.updates) == 0
+    assert all(torch.equal(a, b) for a, b in zip(critic_before, params(agent.behavior.critic)))
+    moments = agent.optimizer.state_dict()["state"]
+    assert all(torch.equal(torch.as_tensor(v), torch.as_tensor(moments[i][k]))
+               for i, m in moments_before.items() for k, v in m.items())
+    fraction = agent.behavior.slow_fraction
+    expected = [slow + fraction * (critic - slow) for slow, critic in zip(slow_before, critic_before)]
+    for a, b in zip(expected, params(agent.behavior.slow_critic)):
+        torch.testing.assert_close(b, a, rtol=0, atol=1e-6)
+    assert not all(torch.equal(a, b) for a, b in zip(slow_before, params(agent.behavior.slow_critic)))
+    metrics = agent.update(sample).floats()
+    assert metrics["opt/finite"] == 1.0 and int(agent.updates) == 1
+    assert not all(torch.equal(a, b) for a, b in zip(critic_before, params(agent.behavior.critic)))

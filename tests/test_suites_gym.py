@@ -238,21 +238,44 @@ def test_errors_are_one_line():
     one_line_error(lambda: gym.make("gym:TestNoRender-v0", 0, obs="pixels"), "--obs state")
     one_line_error(lambda: gym.make("gym:TestImageOnly-v0", 0, obs="state"), "--obs pixels")
     assert gym.hint("CartPole-v1") == "did you mean gym:CartPole-v1? " and gym.hint("walker_walk") == ""
+    assert gym.hint("goal1d:PointGoal-v0") == "did you mean gym:goal1d:PointGoal-v0 (gym:<module>:<EnvId>)? "
+    one_line_error(lambda: envs.check_task("goal1d:PointGoal-v0"), "did you mean gym:goal1d:PointGoal-v0")
+    one_line_error(lambda: gym.make("gym:Blackjack-v1", 0, obs="state"), "docs/own_env.md")
+    one_line_error(lambda: gym.make("gym:no_such_module_xyz:Foo-v0", 0), "PYTHONPATH=path/to/folder")
 
 
 def test_missing_dependency_of_a_module_is_named(tmp_path, monkeypatch):
     (tmp_path / "needs_missing.py").write_text("import not_installed_dependency_xyz\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    one_line_error(lambda: gym.check_name("gym:needs_missing:Foo-v0"),
-                   "'not_installed_dependency_xyz'", "imported by 'needs_missing'")
+    with pytest.raises(ValueError) as info:
+        gym.check_name("gym:needs_missing:Foo-v0")
+    assert "'not_installed_dependency_xyz'" in str(info.value) and "imported by 'needs_missing'" in str(info.value)
+    assert "PYTHONPATH" not in str(info.value)  # the module was found: its dependency is to install
 
 
 # ------------------------------------------------------------------------------ the page's example
+def page_block(name: str) -> str:
+    """The page's python code block of the file ``name`` (its docstring starts with the name)."""
+    blocks = [block for block in re.findall(r"```python\n(.*?)```", PAGE.read_text(), flags=re.S)
+              if block.startswith(f'"""{name}')]
+    assert len(blocks) == 1, name
+    return blocks[0]
+
+
+def test_the_pages_tuple_wrapper_makes_blackjack_a_state_env(tmp_path, monkeypatch):
+    (tmp_path / "tuple_to_dict.py").write_text(page_block("tuple_to_dict.py"))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "tuple_to_dict", raising=False)
+    env = gym.make("gym:tuple_to_dict:BlackjackDict-v1", 3, obs="state", action_repeat=1)
+    assert env.obs_space == {"state": ((32 + 11 + 2,), np.float32)} and env.discrete and env.action_dim == 2
+    state = env.reset()["state"]
+    raw, _ = gymnasium.make("Blackjack-v1").reset(seed=3)  # the same first deal
+    np.testing.assert_array_equal(state, np.concatenate([onehot(raw[0], 32), onehot(raw[1], 11), onehot(int(raw[2]), 2)]))
+
+
 def page_example(tmp_path, monkeypatch) -> Path:
     """docs/own_env.md's example written as ``my_envs.py`` into ``tmp_path``, importable."""
-    blocks = re.findall(r"```python\n(.*?)```", PAGE.read_text(), flags=re.S)
-    assert len(blocks) == 1 and blocks[0].startswith('"""my_envs.py')
-    (tmp_path / "my_envs.py").write_text(blocks[0])
+    (tmp_path / "my_envs.py").write_text(page_block("my_envs.py"))
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.delitem(sys.modules, "my_envs", raising=False)
     return tmp_path

@@ -1,10 +1,10 @@
-"""The update never waits on the host (agent.py, paper §3's update): the NaN/Inf skip is decided on
-the device and the metrics stay there until asked for. Checked against a frozen copy of the
-update as it was when the host decided (``frozen_update``, with LaProp's t and L_t as python
-numbers): the same losses and metrics, weights, LaProp state, slow critic, return-scale EMAs,
-DreamerPro's EMA, counters and skips, over updates with a NaN reward and an Inf gradient; a
-checkpoint of the old form resumes identically; an unlogged update and the loop step around it
-call none of the tensor methods that read a value on the host."""
+"""The update that never waits on the host (fast/update.py, the fast form of ``Agent.update``,
+paper §3's update) against the plain update, the definition (agent.py), where the host reads the
+update count and the skip flag: the same losses and metrics, weights, LaProp state, slow critic,
+return-scale EMAs, DreamerPro's EMA, counters, skips and latents, bit for bit, over updates with
+a NaN reward and an Inf gradient; a checkpoint of the plain form resumes identically in the fast
+one; an unlogged update and the loop step around it call none of the tensor methods that read a
+value on the host, where the plain update does."""
 
 import copy
 import math
@@ -18,104 +18,32 @@ from agent import Agent
 from baselines import representation_term
 from infra.run import NonFiniteUpdates, Progress, Run
 from infra.skips import SkipGuard
-from optim import clip_grad_agc_, warmup_lr
 from test_agent import DEBUG, OBS, A, B, T, random_replay
 
-
-# ------------------------------------------------------------------------ the update as it was
-class FrozenLaProp(torch.optim.Optimizer):
-    """``optim.LaProp`` as it was: t and L_t python numbers, the step always taken."""
-
-    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-20):
-        super().__init__(params, dict(lr=lr, betas=tuple(betas), eps=eps))
-
-    @torch.no_grad()
-    def step(self):
-        for group in self.param_groups:
-            beta1, beta2 = group["betas"]
-            lr, eps = group["lr"], group["eps"]
-            for param in group["params"]:
-                if param.grad is None:
-                    continue
-                grad, state = param.grad, self.state[param]
-                if not state:
-                    state.update(step=0, lr_sum=0.0, exp_avg=torch.zeros_like(param),
-                                 exp_avg_sq=torch.zeros_like(param))
-                state["step"] += 1
-                step, exp_avg, exp_avg_sq = state["step"], state["exp_avg"], state["exp_avg_sq"]
-                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-                normed = grad / ((exp_avg_sq / (1 - beta2 ** step)).sqrt() + eps)
-                exp_avg.mul_(beta1).add_(normed, alpha=(1 - beta1) * lr)
-                state["lr_sum"] = beta1 * state["lr_sum"] + (1 - beta1) * lr
-                param.add_(exp_avg, alpha=-lr / state["lr_sum"])
-
-
-def frozen_update(self, optimizer, sample):
-    """``Agent.update`` as it was, on agent ``self`` with a ``FrozenLaProp``: the host reads the
-    flag (``bool(finite)``) and the metrics (``.tolist()``)."""
-    batch, stoch0, deter0 = self.split_sample(sample)
-    term = self.world_model.term
-    slow_before = self.behavior.update_slow_critic(int(self.updates))
-    norm_before = [stat.clone() for stat in self.behavior.ret_norm.buffers()]
-    term_before = term.before_losses(self.world_model) if term is not None else None
-    wm_losses, wm_metrics, post = self.world_model.loss(batch, stoch0, deter0)
-    start_stoch = post["stoch"].detach().reshape(-1, *post["stoch"].shape[2:])
-    start_deter = post["deter"].detach().reshape(-1, post["deter"].shape[-1])
-    traj = self.behavior.imagine(self.world_model, start_stoch, start_deter)
-    scale = self.behavior.ret_norm.update(traj["ret"])
-    ac_losses, ac_metrics = self.behavior.loss(traj, scale, post["feat"], batch)
-    losses = {**wm_losses, **ac_losses}
-    total = sum(self.scales[name] * value.to(torch.promote_types(value.dtype, torch.float32))
-                for name, value in losses.items())
-    optimizer.zero_grad(set_to_none=True)
-    total.backward()
-    if term is not None:
-        term.after_backward()
-    grad_norms = clip_grad_agc_(self.trained, self.agc, self.agc_pmin)
-    finite = torch.isfinite(total) & torch.isfinite(grad_norms).all()
-    if bool(finite):
-        for group in optimizer.param_groups:
-            group["lr"] = warmup_lr(int(self.updates), self.lr, self.warmup)
-        optimizer.step()
-        self.updates += 1
-    else:
-        self.behavior.restore_slow_critic(slow_before)
-        for stat, old in zip(self.behavior.ret_norm.buffers(), norm_before):
-            stat.copy_(old)
-        if term is not None:
-            term.undo(term_before)
-        self.skipped += 1
-    optimizer.zero_grad(set_to_none=True)
-    metrics = {f"loss/{name}": value for name, value in losses.items()}
-    metrics.update({f"wm/{k}": v for k, v in wm_metrics.items()})
-    metrics.update({f"ac/{k}": v for k, v in ac_metrics.items()})
-    metrics.update({"loss/total": total, "opt/grad_norm": grad_norms.square().sum().sqrt()})
-    values = torch.stack([value.detach().float().reshape(()) for value in metrics.values()]).tolist()
-    metrics = dict(zip(metrics, values))
-    metrics["opt/lr"] = float(optimizer.param_groups[0]["lr"])
-    metrics["opt/finite"] = float(bool(finite))
-    return metrics, post["stoch"].detach(), post["deter"].detach()
+DEVICE_SIDE = ("Agent.update", "LaProp.step")  # the update's fast form and the LaProp step it needs
 
 
 # ------------------------------------------------------------------------ the runs compared
 KINDS = ["ok", "ok", "nan_reward", "ok", "inf_grad", "inf_grad", "ok", "nan_reward", "ok", "ok"]
+# case: (term, behavior options, whether the other fast forms are in place in both agents)
 CASES = {"r2": ({}, {}, False), "r2-fast-slow-every-2": ({}, {"slow_every": 2}, True),
          "dreamerpro": ({"rep_loss": "dreamerpro", "pro_freeze": 2}, {}, True)}
 
 
-def build(case):
-    term, behavior, fast_forms = CASES[case]
+def build(case, device_side=True):
+    """An agent of ``case`` with the update that never waits (``device_side``) or the plain update;
+    the modules' other fast forms in both or neither, as the case says; the same initial weights."""
+    term, behavior, others = CASES[case]
     torch.manual_seed(0)
     model = {**DEBUG, **({"representation": representation_term(term)} if term else {})}
     agent = Agent(OBS, A, model=model, behavior=behavior, lr=1e-3, warmup=4)
-    if fast_forms:
-        fast.apply(agent)
-    return agent
+    chosen = {name for name in fast.names() if name in DEVICE_SIDE and device_side or name not in DEVICE_SIDE and others}
+    return fast.apply(agent, skip=[name for name in fast.names() if name not in chosen])
 
 
-def updated(agent, sample, kind, optimizer=None):
-    """One update of ``kind`` (a NaN reward in a data position, or an Inf gradient of one weight),
-    with the new update (``optimizer`` None) or the frozen one; the same random draws for both."""
+def updated(agent, sample, kind):
+    """One update of ``kind`` (a NaN reward in a data position, or an Inf gradient of one weight);
+    the same random draws for every agent."""
     sample = dict(sample)
     if kind == "nan_reward":
         sample["reward"] = sample["reward"].clone()
@@ -124,56 +52,55 @@ def updated(agent, sample, kind, optimizer=None):
         if kind == "inf_grad" else None
     torch.manual_seed(7)
     try:
-        if optimizer is None:
-            result = agent.update(sample)
-            return result.metrics(), result.stoch, result.deter
-        return frozen_update(agent, optimizer, sample)
+        return agent.update(sample)
     finally:
         if hook is not None:
             hook.remove()
 
 
-def assert_same_state(agent, reference, optimizer, reference_optimizer):
+def assert_same_state(agent, reference):
     ours, theirs = agent.state_dict(), reference.state_dict()
     assert ours.keys() == theirs.keys()
     for name in ours:  # weights, slow critic, return-scale EMAs, DreamerPro's EMA, the counters
         assert ours[name].dtype == theirs[name].dtype and torch.equal(ours[name], theirs[name]), name
-    ours, theirs = optimizer.state_dict()["state"], reference_optimizer.state_dict()["state"]
+    ours, theirs = agent.optimizer.state_dict()["state"], reference.optimizer.state_dict()["state"]
     assert ours.keys() == theirs.keys()
     for index, state in theirs.items():
-        assert type(ours[index]["step"]) is int and type(ours[index]["lr_sum"]) is float
+        assert type(ours[index]["step"]) is type(state["step"]) is int and type(ours[index]["lr_sum"]) is float
         assert ours[index]["step"] == state["step"] and ours[index]["lr_sum"] == state["lr_sum"]
         assert torch.equal(ours[index]["exp_avg"], state["exp_avg"])
         assert torch.equal(ours[index]["exp_avg_sq"], state["exp_avg_sq"])
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_the_update_equals_the_host_decided_one(case):
-    agent, reference, resumed = build(case), build(case), None
-    frozen = FrozenLaProp(reference.trained, lr=warmup_lr(0, reference.lr, reference.warmup))
+def test_the_device_side_update_equals_the_plain_update(case):
+    agent, reference, resumed = build(case), build(case, device_side=False), None
+    assert "Agent.update" in fast.applied(agent) and "Agent.update" not in fast.applied(reference)
     replay = random_replay(agent, steps=24)
     for index, kind in enumerate(KINDS):
-        if index == 4:  # a checkpoint of the old form (t and L_t numbers) resumes identically
+        if index == 4:  # a checkpoint of the plain form (t and L_t numbers) resumes identically
             resumed = build(case)
-            saved = copy.deepcopy({"agent": reference.state_dict(), "optimizer": frozen.state_dict()})  # as read from a file
+            saved = copy.deepcopy({"agent": reference.state_dict(), "optimizer": reference.optimizer.state_dict()})
             resumed.load_state_dict(saved["agent"])
             resumed.optimizer.load_state_dict(saved["optimizer"])
         sample = replay.sample(B, T)
-        expected, stoch, deter = updated(reference, sample, kind, frozen)
+        expected_result = updated(reference, sample, kind)
+        expected = expected_result.floats()
         for other in (agent, resumed) if resumed is not None else (agent,):
-            have, have_stoch, have_deter = updated(other, sample, kind)
+            result = updated(other, sample, kind)
+            have = result.floats()
             assert have.keys() == expected.keys()  # every loss and metric, opt/lr and opt/finite, to the bit
             assert all(have[k] == expected[k] or math.isnan(have[k]) and math.isnan(expected[k]) for k in have), kind
-            if expected["opt/finite"]:
-                assert torch.equal(have_stoch, stoch) and torch.equal(have_deter, deter)
-            else:  # the stored latents: writing them back leaves the replay as it was
-                assert torch.equal(have_stoch, sample["stoch"][:, 1:]) and torch.equal(have_deter, sample["deter"][:, 1:])
-            assert_same_state(other, reference, other.optimizer, frozen)
+            assert result.finite.dtype == torch.bool and bool(result.finite) == bool(expected_result.finite)
+            assert torch.equal(result.stoch, expected_result.stoch) and torch.equal(result.deter, expected_result.deter)
+            assert_same_state(other, reference)
         assert expected["opt/finite"] == (kind == "ok"), (index, kind)
+        if kind != "ok":  # the stored latents: writing them back leaves the replay as it was
+            assert torch.equal(expected_result.stoch, sample["stoch"][:, 1:])
     assert int(agent.skipped) == KINDS.count("nan_reward") + KINDS.count("inf_grad")
     assert int(agent.updates) == KINDS.count("ok")
-    if case == "dreamerpro":
-        assert int(agent.world_model.dreamerpro.ema_updates) == KINDS.count("ok")
+    if case == "dreamerpro":  # the EMA steps at every update, skipped or not (the official order)
+        assert int(agent.world_model.dreamerpro.ema_updates) == len(KINDS)
 
 
 # ------------------------------------------------------------------------ no host read
@@ -221,17 +148,16 @@ def test_an_unlogged_update_reads_nothing_on_the_host(case, no_host_reads, tmp_p
             sample["reward"][1, 3] = float("nan")
         with no_host_reads():  # the loop's update lines, as train.train runs them
             result = agent.update(run.to_device(sample))
-            assert run.updated(result, sample)
+            run.updated(result, sample)
             replay.write_latents(sample, result.stoch, result.deter)
     assert int(agent.updates) == 2 and int(agent.skipped) == 1 and not run.logger.records
 
 
-def test_the_check_fails_on_the_host_decided_update(no_host_reads):
-    agent = build("r2")
-    frozen = FrozenLaProp(agent.trained, lr=agent.lr)
+def test_the_check_fails_on_the_plain_update(no_host_reads):
+    agent = build("r2", device_side=False)
     sample = random_replay(agent).sample(B, T)
     with no_host_reads(), pytest.raises(AssertionError, match="a host read"):
-        frozen_update(agent, frozen, sample)
+        agent.update(sample)
 
 
 def test_skips_counted_on_the_device_stop_the_run_when_read(tmp_path):

@@ -167,3 +167,33 @@ def test_decoder_baseline_replaces_r2_with_the_reconstruction_loss():
     assert set(ranks) == {"feature"} and 1.0 <= ranks["feature"].item() <= 4 * 4 + 32
     with pytest.raises(ValueError, match="nope"):
         baselines.representation_term("nope")
+
+
+@pytest.mark.parametrize("form", ["plain", "fast"])
+def test_each_kl_term_trains_its_own_side(form):
+    """L_dyn = KL(sg(q) ‖ p) trains the prior, L_rep = KL(q ‖ sg(p)) the posterior and the encoder
+    (paper §3). With one step (T = 1) from a context latent, h_1 depends on neither the encoder
+    nor q, so the paths are apart: L_dyn reaches the prior head and the recurrent core, never the
+    posterior head or the encoder; L_rep reaches the posterior head, the encoder and the core,
+    never the prior head. No free bits, so that neither clip holds a gradient back."""
+    import fast
+    torch.manual_seed(0)
+    model = WorldModel({"image": ((16, 16, 3), torch.uint8)}, A, **SIZES, free_nats=0.0)
+    batch = {name: value[:, :1] for name, value in make_batch().items()}
+    batch["is_first"] = torch.zeros(B, 1, dtype=torch.bool)  # from the context, not a reset
+    stoch0 = torch.nn.functional.one_hot(torch.randint(0, SIZES["classes"], (B, SIZES["stoch"])),
+                                         SIZES["classes"]).float()
+    deter0 = torch.randn(B, SIZES["deter"])
+    rssm = model.rssm
+    parts = {"prior": rssm.prior_net, "posterior": rssm.posterior_net, "core": rssm.gru_out, "encoder": model.encoder}
+
+    def reached(name):
+        model.zero_grad(set_to_none=True)
+        losses, _, _ = model.loss(batch, stoch0, deter0)
+        losses[name].backward()
+        return {part: any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+                for part, module in parts.items()}
+
+    with fast.applied_to(model, form == "fast"):
+        assert reached("dyn") == {"prior": True, "posterior": False, "core": True, "encoder": False}
+        assert reached("rep") == {"prior": False, "posterior": True, "core": True, "encoder": True}

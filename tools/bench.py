@@ -93,9 +93,9 @@ def timed_update(agent: Agent, replay: Replay, batch: int, length: int) -> tuple
     the update's own work.)"""
     sample = replay.sample(batch, length)
     start, start_cpu = time.perf_counter(), time.process_time()
-    _, stoch, deter = agent.update(sample)
-    replay.write_latents(sample, stoch, deter)
-    if stoch.is_cuda:
+    result = agent.update(sample)
+    replay.write_latents(sample, result.stoch, result.deter)
+    if result.stoch.is_cuda:
         torch.cuda.synchronize()
     return time.perf_counter() - start, time.process_time() - start_cpu
 
@@ -372,7 +372,7 @@ def bench_run(flags: str) -> dict:
     r"""A whole ``train.py`` run with ``flags``, its wall-clock and CPU seconds split into the
     updates, acting and env steps of collection, and evaluation (its acting and env steps apart).
 
-    The pieces are timed by wrapping ``Agent.update``, ``Agent.act``, ``VectorEnv.step_wait`` and
+    The pieces are timed by wrapping the built agent's ``update``, ``Agent.act``, ``VectorEnv.step_wait`` and
     ``train.evaluate`` for the run; "other" is the rest of the loop (replay, logging,
     checkpoints, env start-up). CPU seconds are the main process's: the env workers render in
     their own processes, so an env step's CPU column is only its waiting main process's share.
@@ -404,11 +404,20 @@ def bench_run(flags: str) -> dict:
                 row[2] += time.process_time() - start_cpu
         return wrapper
 
-    patches = [(Agent, "update", "update", None), (Agent, "act", "act", "eval_act"),
-               (VectorEnv, "step_wait", "env_step", "eval_env_step"), (train, "evaluate", "evaluate", None)]
-    saved = [(owner, name, getattr(owner, name)) for owner, name, _, _ in patches]
+    def timing_updates(build_agent):
+        def build(*args, **kwargs):
+            agent = build_agent(*args, **kwargs)
+            agent.update = timed(agent.update, "update")  # the form in place: plain, fast or compiled
+            return agent
+        return build
+
+    patches = [(Agent, "act", "act", "eval_act"), (VectorEnv, "step_wait", "env_step", "eval_env_step"),
+               (train, "evaluate", "evaluate", None)]
+    saved = [(owner, name, getattr(owner, name)) for owner, name, _, _ in patches] + [
+        (train, "build_agent", train.build_agent)]
     for owner, name, label, eval_label in patches:
         setattr(owner, name, timed(getattr(owner, name), label, eval_label))
+    train.build_agent = timing_updates(train.build_agent)  # the fast update is the agent's own attribute
     threads = torch.get_num_threads()
     start, start_cpu = time.perf_counter(), time.process_time()
     error = None
