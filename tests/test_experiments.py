@@ -394,6 +394,22 @@ def test_report_of_fake_runs_writes_the_table_and_the_figures(capsys, tmp_path):
     assert "on different tasks" not in text  # both arms have finished runs on both tasks
 
 
+def test_a_report_names_the_settings_its_runs_recorded(capsys, tmp_path):
+    """The differences a report prints are those of its runs' config.json, not of today's recipe:
+    a setting the runs did not record (or left null) is not named, nor the run's own folder or
+    an "auto" setting the run resolved."""
+    tasks, frames, arms = experiments.CPU["dmc"]
+    recorded = dict(envs=4, lr=0.0003, threads=1, shadow_size=None, logdir="runs/elsewhere", replay_on_device=True)
+    for arm in ("r2", "dreamer"):
+        folder = Path(experiments.run_folder(str(tmp_path), "cpu", "dmc", arm, tasks[0], 0))
+        make_run(folder, tasks[0], arm, {0: 0.0, frames: 500.0}, **recorded)
+    code, lines, err = run(capsys, "report", "dmc", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
+    assert code == 0, err
+    line = next(line for line in lines if line.startswith("Differences from the paper: "))
+    assert "the runs' settings (their config.json): envs 4 (paper 16), lr 0.0003 (paper 4e-05), threads 1 (paper 0)." in line
+    assert not any(word in line for word in ("shadow_size", "logdir", "replay_on_device", "batch_length", "--recipe"))
+
+
 def test_report_warns_when_the_arms_aggregate_over_different_tasks(capsys, tmp_path):
     tasks, frames, arms = experiments.CPU["dmc"]
     for arm, task in (("r2", tasks[0]), ("r2", tasks[1]), ("dreamer", tasks[0])):

@@ -357,8 +357,10 @@ def test_injected_nan_is_skipped_logged_kept_out_of_the_replay_and_stops_the_run
             out["reward"] = torch.full_like(out["reward"], float("nan"))
         return out
 
-    def write_latents(self, sample, stoch, deter):
-        written.append(all(bool(torch.isfinite(x).all()) for x in (sample["reward"], stoch, deter)))
+    def write_latents(self, sample, stoch, deter):  # (finite batch, finite latents, the stored latents)
+        written.append((bool(torch.isfinite(sample["reward"]).all()),
+                        all(bool(torch.isfinite(x).all()) for x in (stoch, deter)),
+                        torch.equal(stoch, sample["stoch"][:, 1:]) and torch.equal(deter, sample["deter"][:, 1:])))
         return real_write(self, sample, stoch, deter)
 
     monkeypatch.setattr(Replay, "sample", sample)
@@ -368,7 +370,9 @@ def test_injected_nan_is_skipped_logged_kept_out_of_the_replay_and_stops_the_run
     code = train.cli([*TINY, "--steps", "600", "--eval-every", "40", "--max-skips", "3", "--logdir", str(tmp_path)])
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
     assert code == 3 and len(errors) == 1 and "3 consecutive updates" in errors[0], errors
-    assert written == [True, True, True]  # the skipped updates wrote nothing back
+    # the good updates wrote fresh posteriors; the skipped ones gave the stored latents back (no
+    # change), and the third skip stopped the run before its write-back
+    assert written == [(True, True, False)] * 3 + [(False, True, True)] * 2
     batch = torch.load(tmp_path / "nonfinite_batch.pt", weights_only=True)
     assert torch.isnan(batch["reward"]).all()
     skips = [r for r in records(tmp_path) if "opt/skips_in_a_row" in r]

@@ -356,20 +356,29 @@ def speed_jobs(grid: Grid, root: str, extra: list) -> list:
 
 
 # ------------------------------------------------------------------------------------ differences
-def recipe_differences(grid: Grid, train) -> list:
+def recipe_differences(grid: Grid, train, configs: dict | None = None) -> list:
     """Lines naming every train.py setting in which the cpu-scale runs differ from the paper's,
-    from train.py's own parser (the paper's flags against the cpu flags, field by field)."""
+    field by field against the paper's flags: the settings of the cpu flags from train.py's own
+    parser, or, with ``configs`` ({arm: a run's config.json}), the settings those runs recorded
+    (a field a run's config.json lacks or leaves null is not compared, nor one the paper's run
+    leaves to the run to resolve, "auto": a report names only what its runs used)."""
     lines, notes = [], []
     seen = {}
     for arm in grid.arms:
         e = grid.experiment
         paper = train.parse_args(["--task", grid.tasks[0], *train_flags("paper", arm, e.paper_frames, (), e.paper_flags)])
         cpu = train.parse_args(["--task", grid.tasks[0], *train_flags("cpu", arm, grid.frames)])
+        compared = {f.name for f in dataclasses.fields(cpu)}
+        if configs is not None and arm in configs:
+            stored = {name: configs[arm][name] for name in compared if configs[arm].get(name) is not None}
+            cpu, compared = dataclasses.replace(cpu, **stored), set(stored) - {"logdir", "seed"}
+            compared -= {name for name in compared if getattr(paper, name) is None}  # "auto": resolved by the run
         unused = ("steps", "recipe") + (() if cpu.rep_loss == "dreamerpro" else  # DreamerPro's own settings
                                         tuple(f.name for f in dataclasses.fields(cpu) if f.name.startswith("pro_")))
         changed = tuple((item.name, getattr(paper, item.name), getattr(cpu, item.name))
                         for item in dataclasses.fields(paper)
-                        if item.name not in unused and getattr(paper, item.name) != getattr(cpu, item.name))
+                        if item.name in compared and item.name not in unused
+                        and getattr(paper, item.name) != getattr(cpu, item.name))
         seen.setdefault(changed, []).append(arm)
         if cpu.rep_loss == "dreamerpro" and cpu.pro_freeze >= run_updates(train, cpu) and not notes:
             official = " (the official setting)" if cpu.pro_freeze == paper.pro_freeze else ""
@@ -379,7 +388,8 @@ def recipe_differences(grid: Grid, train) -> list:
     for changed, arms in seen.items():
         who = "" if len(seen) == 1 else f" ({', '.join(arms)})"
         text = ", ".join(f"{name} {value!s} (paper {old!s})" for name, old, value in changed) or "none"
-        lines.append(f"train.py settings of {shlex.join(CPU_TRAIN_FLAGS)}{who}: {text}")
+        source = "the runs' settings (their config.json)" if configs else f"train.py settings of {shlex.join(CPU_TRAIN_FLAGS)}"
+        lines.append(f"{source}{who}: {text}")
     return lines + notes
 
 
@@ -388,8 +398,9 @@ def run_updates(train, cfg) -> int:
     return int(cfg.steps / train.frames_per_update_of(cfg))
 
 
-def differences(grid: Grid, extra: list) -> list:
-    """Every way these runs differ from the paper's (printed on stderr before the runs)."""
+def differences(grid: Grid, extra: list, configs: dict | None = None) -> list:
+    """Every way these runs differ from the paper's (printed on stderr before the runs; a report
+    passes ``configs``, {arm: config.json of one of its runs}, to name the settings they used)."""
     experiment, lines = grid.experiment, []
     if grid.scale == "cpu":
         paper_tasks, paper_arms = expand(experiment.tasks), list(experiment.arms)
@@ -402,7 +413,7 @@ def differences(grid: Grid, extra: list) -> list:
             lines.append(f"seeds: {','.join(map(str, CPU_SEEDS))} (the paper's: {','.join(map(str, PAPER_SEEDS))})")
         if experiment.kind == "train":
             lines.append(f"frames: {grid.frames:,} per run (the paper's: {experiment.paper_frames:,})")
-            lines += recipe_differences(grid, sweep.import_train())
+            lines += recipe_differences(grid, sweep.import_train(), configs)
         elif experiment.kind == "saliency":
             lines.append("reads the cpu-scale subtle runs: every difference of `subtle --scale cpu` applies")
         else:
@@ -608,7 +619,10 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
              f"aggregates. Intervals: 95 % stratified bootstrap ({args.reps:,} replicates, seed {args.seed}); "
              f"tools/aggregate.py.", ""]
     if grid.scale == "cpu":
-        lines += ["Differences from the paper: " + "; ".join(differences(grid, [])) + ".", ""]
+        configs = {}
+        for result in results:  # the first run of each arm: the arm's runs share their settings
+            configs.setdefault(result.arm, _common.read_config(result.path))
+        lines += ["Differences from the paper: " + "; ".join(differences(grid, [], configs)) + ".", ""]
     summaries = {}
     for suite, tasks in suites_of(grid.tasks).items():
         name = SUITE_NAMES.get(suite, suite)
