@@ -96,6 +96,7 @@ def test_dry_run_at_the_paper_scale_lists_the_paper_grid(name, capsys, tmp_path)
         assert all(line[:2] == ["python", "tools/saliency.py"] for line in words)
         assert {Path(line[2]).relative_to(root / "paper" / "subtle").parts[1] for line in words} == {"reacher_subtle"}
         assert all(line[3] == "--out" and line[4].startswith(str(root / "paper" / "saliency")) for line in words)
+        assert all(line[5] == "--json" and line[6] == line[4][:-len(".png")] + ".json" for line in words)
         assert "wait for their subtle run" in err
     else:
         assert words[0][:4] == ["python", "tools/bench.py", "--rep-losses", "r2,dreamer,dreamerpro"]
@@ -536,3 +537,21 @@ def test_report_of_the_benchmark_and_of_the_saliency_pictures(capsys, tmp_path):
     text = "\n".join(lines)
     assert f"1 of {cpu_runs('saliency')} pictures" in text and "(../r2/reacher_subtle/seed0.png)" in text
     assert (tmp_path / "cpu" / "saliency" / "report" / "saliency.png").is_file()
+    assert "Where the saliency mass sits" not in text  # no numbers beside the picture
+
+    def regions(target, arm):  # tools/saliency.py --json's summary: mass and ratio of each map's regions
+        cell = lambda mass, area: {"mass": mass, "area": area, "ratio": mass / area}  # noqa: E731
+        shares = {"target": cell(target, 0.001), "arm": cell(arm, 0.01), "background": cell(1 - target - arm, 0.989)}
+        return {"regions": {"names": ["target", "arm", "background"], "mean": {"actor": shares, "critic": shares}}}
+
+    picture.with_suffix(".json").write_text(json.dumps(regions(0.02, 0.5)))
+    other = tmp_path / "cpu" / "saliency" / "r2" / "reacher_subtle" / "seed100.png"
+    plt.imsave(other, np.zeros((20, 10, 3)))
+    other.with_suffix(".json").write_text(json.dumps(regions(0.04, 0.3)))
+    code, lines, err = run(capsys, "report", "saliency", "--scale", "cpu", "--root", tmp_path)
+    assert code == 0, err
+    rows = [line for line in lines if line.startswith("| R2-Dreamer |")]
+    assert rows[-3:] == ["| R2-Dreamer | 0 | 0.02 (×20.0) | 0.50 (×50.0) | 0.48 (×0.5) | 0.02 (×20.0) | 0.50 (×50.0) | 0.48 (×0.5) |",
+                         "| R2-Dreamer | 100 | 0.04 (×40.0) | 0.30 (×30.0) | 0.66 (×0.7) | 0.04 (×40.0) | 0.30 (×30.0) | 0.66 (×0.7) |",
+                         "| R2-Dreamer | mean of 2 | 0.03 (×30.0) | 0.40 (×40.0) | 0.57 (×0.6) | 0.03 (×30.0) | 0.40 (×40.0) | 0.57 (×0.6) |"]
+    assert "| agent | seed | actor target | actor arm | actor background | critic target | critic arm | critic background |" in lines

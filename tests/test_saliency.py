@@ -241,6 +241,9 @@ class FlippedImageEnv:
         self.count += 1
         return self.observation()
 
+    def close(self):
+        pass
+
 
 def test_greedy_episode_keeps_each_observation_with_the_state_before_it():
     agent = tiny_agent(seed=9)
@@ -350,3 +353,221 @@ def test_tiny_real_runs_r2_and_decoder(tmp_path):
         assert sum(line.startswith("step ") for line in lines) == 2 and lines[-1] == f"wrote {out}"
         assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert folder_digest(run) == before, "the tool changed the run folder"
+
+
+# ------------------------------------------------------------------------------ regions
+def hand_regions():
+    """A 4 × 4 labelling: target (0) the top-left pixel, arm (1) the rest of the top row, background (2)."""
+    labels = np.full((4, 4), 2)
+    labels[0, 0] = 0
+    labels[0, 1:] = 1
+    return labels, saliency.region_coverage(labels, 3)
+
+
+def test_region_shares_of_hand_made_maps():
+    labels, coverage = hand_regions()
+    assert coverage.shape == (3, 4, 4) and np.array_equal(coverage.sum(0), np.ones((4, 4)))
+    score = np.random.default_rng(0).random((4, 4))
+    shares = saliency.region_shares(score, coverage)
+    for region in range(3):  # the sums written out, pixel by pixel
+        inside = sum(score[y, x] for y in range(4) for x in range(4) if labels[y, x] == region)
+        assert shares["mass"][region] == pytest.approx(inside / score.sum(), rel=1e-12)
+        assert shares["area"][region] == pytest.approx((labels == region).sum() / 16)
+    assert shares["mass"].sum() == pytest.approx(1.0) and shares["area"].sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(shares["ratio"], shares["mass"] / shares["area"])
+    on_target = saliency.region_shares(np.where(labels == 0, 3.0, 0.0), coverage)  # all the mass on the target
+    np.testing.assert_allclose(on_target["mass"], [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(on_target["ratio"], [16.0, 0.0, 0.0])
+    uniform = saliency.region_shares(np.full((4, 4), 0.7), coverage)
+    np.testing.assert_allclose(uniform["mass"], uniform["area"])
+    np.testing.assert_allclose(uniform["ratio"], 1.0)
+    assert np.isnan(saliency.region_shares(np.zeros((4, 4)), coverage)["mass"]).all()  # no mass to share
+    empty = saliency.region_shares(score, saliency.region_coverage(np.full((4, 4), 2), 3))
+    assert np.isnan(empty["ratio"][:2]).all() and empty["ratio"][2] == pytest.approx(1.0)
+
+
+def test_supersampled_coverage_counts_the_subpixels():
+    labels = np.full((4, 4), 2)  # K = 2: observation pixel (0, 0) covers labels[0:2, 0:2]
+    labels[0, 0] = 0  # a quarter of pixel (0, 0) is target
+    labels[0:2, 2:4] = 1  # pixel (0, 1) is all arm
+    labels[3, 3] = 1  # a quarter of pixel (1, 1) is arm
+    coverage = saliency.region_coverage(labels, 3, supersample=2)
+    assert coverage.shape == (3, 2, 2)
+    np.testing.assert_allclose(coverage[0], [[0.25, 0.0], [0.0, 0.0]])
+    np.testing.assert_allclose(coverage[1], [[0.0, 1.0], [0.0, 0.25]])
+    np.testing.assert_allclose(coverage.sum(0), 1.0)
+    shares = saliency.region_shares(np.array([[4.0, 0.0], [0.0, 0.0]]), coverage)
+    np.testing.assert_allclose(shares["mass"], [0.25, 0.0, 0.75])
+    np.testing.assert_allclose(shares["area"], [0.25 / 4, 1.25 / 4, 2.5 / 4])
+
+
+def test_region_labels_take_geoms_only_and_the_skybox_is_background():
+    geom_region = np.array([2, 0, 1, 1])  # geom 1 the target, geoms 2, 3 the arm
+    ids = np.array([[1, 2, 3], [0, -1, 2]])
+    kinds = np.array([[saliency.GEOM] * 3, [saliency.GEOM, -1, 6]])  # −1: nothing (skybox); 6: a site
+    labels = saliency.region_labels(np.stack([ids, kinds], -1), geom_region, 2)
+    assert labels.tolist() == [[0, 1, 1], [2, 2, 2]]
+
+
+def test_mean_shares_is_the_ratio_of_the_means_over_frames_with_mass():
+    labels, coverage = hand_regions()
+    first = saliency.region_shares(np.where(labels == 0, 1.0, 0.0), coverage)
+    empty_target = saliency.region_coverage(np.where(labels == 0, 2, labels), 3)  # the target hidden
+    second = saliency.region_shares(np.ones((4, 4)), empty_target)
+    no_mass = saliency.region_shares(np.zeros((4, 4)), coverage)
+    means = saliency.mean_shares([first, second, no_mass])
+    np.testing.assert_allclose(means["mass"], (first["mass"] + second["mass"]) / 2)
+    np.testing.assert_allclose(means["area"], (first["area"] + second["area"]) / 2)
+    np.testing.assert_allclose(means["ratio"], means["mass"] / means["area"])
+    assert means["ratio"][0] == pytest.approx(0.5 / (0.5 / 16))
+    assert saliency.shares_json(("target", "arm", "background"), no_mass)["target"] == \
+        {"mass": None, "area": 1 / 16, "ratio": None}  # NaN is JSON's null
+
+
+def dmc_env(task, seed=0, size=64, episode_frames=1000):
+    from suites import rendering
+    rendering.select_backend()  # before dm_control imports MuJoCo, as envs.make_env does
+    from suites.dmc import DMCEnv
+    return DMCEnv(task, seed=seed, size=(size, size), episode_frames=episode_frames)
+
+
+def test_reacher_segmentation_finds_target_and_arm_and_partitions_the_pixels():
+    env = dmc_env("reacher_easy", seed=1)
+    try:
+        image = env.reset()["image"].astype(np.float64)
+        segmenter = saliency.Segmenter(env)
+        model = env.physics.model
+        assert saliency.dmc_domain(env) == "reacher" and segmenter.kind == "reacher" and segmenter.camera == 0
+        import mujoco
+        assert saliency.GEOM == int(mujoco.mjtObj.mjOBJ_GEOM)
+        assert segmenter.names == ("target", "arm", "background")
+        region = {model.id2name(g, "geom"): int(segmenter.geom_region[g]) for g in range(model.ngeom)}
+        assert region["target"] == 0 and region["arm"] == region["hand"] == region["finger"] == 1
+        assert region["ground"] == region["root"] == region["wall_x"] == 2
+        coverage = segmenter(env)
+        assert coverage.shape == (3, 64, 64) and set(np.unique(coverage)) <= {0.0, 1.0}
+        np.testing.assert_array_equal(coverage.sum(0), 1.0)  # every pixel in exactly one region
+        target, arm, background = (coverage[k] == 1 for k in range(3))
+        assert target.sum() > 10 and arm.sum() > 10 and background.sum() > 3000
+        # The segmentation is the observation's picture: the target's pixels are red (material
+        # 0.6, 0.3, 0.3), the arm's tan (0.7, 0.5, 0.3), the floor and walls blue (the grid, 0.3, 0.5, 0.7).
+        red, green, blue = (image[..., c] for c in range(3))
+        assert (red - green)[target].mean() > 60 and (green - blue)[target].mean() < 15
+        assert (green - blue)[arm].mean() > 40 and (red - blue)[arm].mean() > 60
+        assert (blue - red)[background].mean() > 40
+        # Supersampled: the same regions, their areas within the pixels at their edges.
+        fine = saliency.Segmenter(env, 4)(env)
+        np.testing.assert_allclose(fine.sum(0), 1.0, atol=1e-6)
+        assert abs(fine[0].sum() - target.sum()) < 0.25 * target.sum()
+        with pytest.raises(_common.ToolError, match="offscreen framebuffer"):
+            saliency.Segmenter(env, 8)  # 512 rows: more than reacher's 480
+    finally:
+        env.close()
+
+
+def test_reacher_subtle_keeps_the_regions_and_its_target_is_about_a_pixel():
+    env = dmc_env("reacher_subtle", seed=0)
+    try:
+        env.reset()
+        segmenter = saliency.Segmenter(env, 4)
+        assert saliency.dmc_domain(env) == "reacher" and segmenter.names == ("target", "arm", "background")
+        assert env.physics.named.model.geom_size["target", 0] == pytest.approx(0.005)
+        coverage = segmenter(env)
+        assert 0.1 < coverage[0].sum() < 3.0  # the shrunk target: about one 64 × 64 pixel
+        assert coverage[1].sum() > 10
+    finally:
+        env.close()
+
+
+def test_other_dmc_tasks_split_bodies_from_the_world():
+    env = dmc_env("cartpole_swingup", seed=0)
+    try:
+        env.reset()
+        segmenter = saliency.Segmenter(env)
+        assert segmenter.kind == "bodies" and segmenter.names == ("bodies", "background")
+        coverage = segmenter(env)
+        assert coverage[0].sum() > 10 and coverage[1].sum() > 1000
+        np.testing.assert_array_equal(coverage.sum(0), 1.0)
+    finally:
+        env.close()
+    assert saliency.dmc_domain(FlippedImageEnv()) is None
+    with pytest.raises(_common.ToolError, match="not a DeepMind Control task"):
+        saliency.Segmenter(FlippedImageEnv())
+
+
+def test_greedy_episode_segments_each_observation_at_its_own_state():
+    agent = tiny_agent(seed=10, size=64)
+    env = dmc_env("reacher_easy", seed=2, episode_frames=24)  # 12 steps
+    segmenter = saliency.Segmenter(env)
+
+    def segment(env):  # the tool's regions and, from the same physics state, the RGB picture
+        return segmenter(env), env.physics.render(64, 64, camera_id=segmenter.camera)
+
+    try:
+        torch.manual_seed(0)
+        steps, _ = saliency.greedy_episode(agent, env, torch.device("cpu"), segment)
+    finally:
+        env.close()
+    assert len(steps) == 13
+    arms = []
+    for step in steps:
+        coverage, picture = step["regions"]
+        assert np.array_equal(picture, step["image"].numpy()), "segmented at another state than the observation's"
+        image = step["image"].numpy().astype(np.float64)
+        arm = coverage[1] == 1
+        assert (image[..., 1] - image[..., 2])[arm].mean() > 40  # tan, as the arm is in this very frame
+        arms.append(arm)
+    assert any(not np.array_equal(arms[0], arm) for arm in arms[1:]), "the arm should move in the episode"
+
+
+def fake_run(tmp_path, monkeypatch, task, agent, env, size=64):
+    """A run folder whose checkpoint is never read: _run.load_run and _run.make_env give ``agent`` and ``env``."""
+    write_config(tmp_path / "run", task=task, obs="pixels", image_size=size, seed=0)
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")
+    monkeypatch.setattr(saliency._run, "load_run",
+                        lambda path, device, cfg: type("Run", (), {"agent": agent, "device": torch.device("cpu")}))
+    monkeypatch.setattr(saliency._run, "make_env", lambda cfg, seed: env)
+    return tmp_path / "run"
+
+
+def test_the_command_prints_and_writes_the_region_shares(tmp_path, monkeypatch, capsys):
+    run = fake_run(tmp_path, monkeypatch, "reacher_easy", tiny_agent(seed=11, size=64),
+                   dmc_env("reacher_easy", seed=0, episode_frames=20))
+    out, out_json = tmp_path / "s.png", tmp_path / "s.json"
+    code, stdout, err = run_main([str(run), "--out", str(out), "--json", str(out_json), "--frames", "2",
+                                  "--stride", "16", "--samples", "1", "--seg-supersample", "2"], capsys)
+    assert code == 0, err
+    result = json.loads(out_json.read_text())
+    assert result["task"] == "reacher_easy" and result["observations"] == 11 and result["regions_note"] is None
+    regions = result["regions"]
+    assert regions["segmentation"] == "reacher" and regions["names"] == ["target", "arm", "background"]
+    assert regions["supersample"] == 2 and [frame["step"] for frame in result["frames"]] == [2, 8]
+    for frame in result["frames"]:
+        for name in ("actor", "critic"):
+            shares = frame[name]["regions"]
+            assert sum(shares[region]["area"] for region in regions["names"]) == pytest.approx(1.0)
+            if frame[name]["max"] > 0:
+                assert sum(shares[region]["mass"] for region in regions["names"]) == pytest.approx(1.0)
+    for name in ("actor", "critic"):
+        mean = regions["mean"][name]["target"]
+        assert mean["area"] == pytest.approx(np.mean([f[name]["regions"]["target"]["area"] for f in result["frames"]]))
+    lines = stdout.splitlines()
+    table = lines.index(next(line for line in lines if line.startswith("region shares (reacher")))
+    assert lines[table + 1].split() == ["target", "arm", "background"]
+    assert [line.split()[:2] for line in lines[table + 2:table + 8]] == [
+        ["2", "actor"], ["2", "critic"], ["8", "actor"], ["8", "critic"], ["mean", "actor"], ["mean", "critic"]]
+    assert lines[-2:] == [f"wrote {out}", f"wrote {out_json}"]
+
+
+def test_a_task_without_mujoco_scene_gets_a_note_and_no_table(tmp_path, monkeypatch, capsys):
+    run = fake_run(tmp_path, monkeypatch, "synthetic_dot", tiny_agent(seed=12), FlippedImageEnv(), size=16)
+    out_json = tmp_path / "s.json"
+    code, stdout, err = run_main([str(run), "--out", str(tmp_path / "s.png"), "--json", str(out_json),
+                                  "--frames", "2", "--stride", "8", "--samples", "0"], capsys)
+    assert code == 0, err
+    result = json.loads(out_json.read_text())
+    assert result["regions"] is None and "not a DeepMind Control task" in result["regions_note"]
+    assert "no region shares: synthetic_dot is not a DeepMind Control task" in stdout
+    assert "regions" not in result["frames"][0]["actor"] and "region shares (" not in stdout
+    assert run_main([str(run), "--json", str(run / "s.json")], capsys)[2].startswith("error: --json")
+    assert "--seg-supersample must be a positive integer" in run_main([str(run), "--seg-supersample", "0"], capsys)[2]

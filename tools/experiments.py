@@ -341,9 +341,47 @@ def saliency_jobs(grid: Grid, root: str, extra: list) -> list:
                 source = run_folder(root, grid.scale, "subtle", arm, task, seed)
                 out = os.path.join(experiment_folder(root, grid.scale, grid.name), arm, task, f"seed{seed}.png")
                 ready = _common.is_finished(Path(source), grid.frames)
+                numbers = os.path.splitext(out)[0] + ".json"  # the region shares beside the picture
                 jobs.append((arm, ToolJob(f"{task} ({arm})", seed, out, "saliency.py",
-                                          [source, "--out", out, *SALIENCY_FLAGS[grid.scale], *extra], ready)))
+                                          [source, "--out", out, "--json", numbers, *SALIENCY_FLAGS[grid.scale],
+                                           *extra], ready)))
     return jobs
+
+
+def region_rows(jobs: list) -> tuple[list, list]:
+    """(header, rows) of where each picture's saliency mass sits: per agent and seed, each map's
+    mass share and mass share / area share of every region (tools/saliency.py's ``--json``,
+    averaged over its kept frames), then the mean of each agent's seeds. Pictures without the
+    numbers (made before ``--json``, or of a task without a segmentation) are left out."""
+    per_arm, rows, names = {}, [], None
+    for arm, job in jobs:
+        path = Path(os.path.splitext(job.logdir)[0] + ".json")
+        if not (job.finished() and path.is_file()):
+            continue
+        regions = json.loads(path.read_text()).get("regions")
+        if not regions:
+            continue
+        names = names or regions["names"]
+        cells = [regions["mean"][kind][name] for kind in ("actor", "critic") for name in names]
+        per_arm.setdefault(arm, []).append(cells)
+        rows.append([ARMS[arm][0], str(job.seed), *(share_text(cell) for cell in cells)])
+    for arm, seeds in per_arm.items():
+        mean = [{key: _mean([cells[i][key] for cells in seeds]) for key in ("mass", "ratio")} for i in range(len(seeds[0]))]
+        rows.append([ARMS[arm][0], f"mean of {len(seeds)}", *(share_text(cell) for cell in mean)])
+    header = ["agent", "seed", *(f"{kind} {name}" for kind in ("actor", "critic") for name in names or ())]
+    return header, rows
+
+
+def _mean(values: list):
+    values = [value for value in values if value is not None]
+    return sum(values) / len(values) if values else None
+
+
+def share_text(cell: dict) -> str:
+    """"mass share (× ratio)": 0.31 (×15.2); — where a region was empty."""
+    if cell.get("mass") is None or cell.get("ratio") is None:
+        return "—"
+    return f"{cell['mass']:.2f} (×{cell['ratio']:.1f})"
 
 
 def speed_jobs(grid: Grid, root: str, extra: list) -> list:
@@ -774,6 +812,12 @@ def report_saliency(grid: Grid, args, out_dir: Path) -> str:
     lines = [f"# saliency at the {grid.scale} scale", "", f"The paper's claim (§5): {grid.experiment.claim}.", "",
              f"{len(made)} of {len(jobs)} pictures (tools/saliency.py on the subtle runs of "
              f"{', '.join(grid.tasks)}).", "", aggregate.markdown_table(["agent", "seed", "saliency"], rows), ""]
+    header, shares = region_rows(saliency_jobs(grid, args.root, []))
+    if shares:
+        lines += ["Where the saliency mass sits, measured from the maps: per map, the share of its mass on each "
+                  "region and, in brackets, that share over the region's share of the image (×1: no more than a "
+                  "uniform map; the mean of the kept frames, tools/saliency.py's region shares).", "",
+                  aggregate.markdown_table(header, shares), ""]
     first = {}
     for arm, job in saliency_jobs(grid, args.root, []):
         if job.finished():

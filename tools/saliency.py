@@ -1,6 +1,7 @@
 r"""Perturbation saliency of a trained agent's actor and critic (paper §5, the saliency figure).
 
     python tools/saliency.py RUN_DIR --out saliency.png [--frames 4] [--patch 5] [--sigma 3] [--stride 2]
+                             [--json saliency.json] [--seg-supersample 4]
 
 The paper compares where R2-Dreamer and the decoder baseline look on DMC-Subtle (§5): R2-Dreamer's
 actor and critic react to the small task-critical object (reacher's target), the decoder's much
@@ -32,10 +33,25 @@ image's effect on the posterior counts. The scores are averaged over ``--samples
 
 The figure: one row per kept frame, columns observation / actor saliency / critic saliency, each
 map normalised by its own maximum (printed) and laid over the frame, upsampled ``--zoom`` times.
+
+Where the mass of a map lies, measured (DeepMind Control tasks): during the episode every
+observation's MuJoCo state is also rendered as a segmentation (same camera, the observation's size)
+and its pixels grouped into regions — on reacher (reacher_easy, reacher_hard, reacher_subtle)
+target / arm / background, on the other domains bodies / background (``geom_regions``). With S the
+score map at the observation's resolution (``upsample_scores``, zoom 1) and c_r(y, x) ∈ [0, 1] the
+share of pixel (y, x) in region r (0 or 1; fractional with ``--seg-supersample K`` > 1, the
+segmentation rendered K times larger and averaged over each K × K block):
+
+    mass_r = Σ S c_r / Σ S,   area_r = Σ c_r / (H W),   ratio_r = mass_r / area_r
+
+per kept frame and map (actor, critic), and over the kept frames (``mean_shares``). ratio_r > 1: the
+map concentrates on r. The table is printed; ``--json`` writes it with the per-frame numbers. Other
+tasks (not DeepMind Control: no dm_control physics to segment) get no table and a note.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -52,6 +68,7 @@ from tools import _common  # noqa: E402
 from tools import _run  # noqa: E402
 from tools._common import ToolError  # noqa: E402
 
+DEFAULT_SUPERSAMPLE = 4  # segmentation renders per observation side (fractional region coverage)
 ACTOR_COLOUR, CRITIC_COLOUR = (0.0, 0.45, 1.0), (1.0, 0.15, 0.0)  # Greydanus et al.: blue actor, red critic
 
 
@@ -227,13 +244,17 @@ def saliency_scores(agent, image: torch.Tensor, state, is_first: torch.Tensor, m
 
 # ------------------------------------------------------------------------------ the episode
 @torch.no_grad()
-def greedy_episode(agent, env, device: torch.device):
+def greedy_episode(agent, env, device: torch.device, segment=None):
     r"""Play one episode with the greedy policy (``agent.act(..., explore=False)``: the filtered
     posterior, then the actor's mode), keeping each observation with the state before it.
 
+    Args:
+        segment: None, or a callable env → array called at each observation's own state: right
+            after the reset or step that returned it, before the next action (``Segmenter``).
     Returns:
         steps: list of dicts image (H, W, 3) uint8 tensor, state (stoch (1, S, K), deter (1, D),
-            prev_action (1, A)) before the observation, is_first (1,) bool;
+            prev_action (1, A)) before the observation, is_first (1,) bool, and with ``segment``
+            regions (its result);
         the episode's return.
     """
     try:
@@ -246,6 +267,8 @@ def greedy_episode(agent, env, device: torch.device):
         image = torch.as_tensor(np.ascontiguousarray(obs["image"])).to(device)  # MuJoCo's rows come flipped
         is_first = torch.as_tensor([bool(obs["is_first"])], device=device)
         steps.append({"image": image, "state": state, "is_first": is_first})
+        if segment is not None:
+            steps[-1]["regions"] = segment(env)  # the physics is still at this observation's state
         action, state = agent.act({"image": image[None], "is_first": is_first}, state, explore=False)
         if obs["is_last"]:
             break
@@ -302,6 +325,208 @@ def draw(rows: list[dict], title: str, stride: int, zoom: int):
     return fig
 
 
+# ------------------------------------------------------------------------------ regions (DeepMind Control)
+GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM: the object type of a segmentation pixel that a geom covers
+REACHER_ARM = ("arm", "hand", "finger")  # the bodies of the arm in dm_control's reacher.xml
+BACKGROUND = "background"
+
+
+def dmc_domain(env) -> str | None:
+    """The dm_control domain of a DeepMind Control env (a suite, DMC-Subtle or Distracting Control
+    Suite task: ``reacher_subtle`` → reacher, ``dcs_walker_walk`` → walker); None for any other env."""
+    from suites import distracting
+    from suites.dmc import DMCEnv, parse_name
+    from suites.dmc_subtle import SUBTLE_TASKS
+    if not isinstance(env, DMCEnv):
+        return None
+    if env.task in SUBTLE_TASKS:
+        return SUBTLE_TASKS[env.task][0]
+    name = env.task[len(distracting.PREFIX):] if env.task.startswith(distracting.PREFIX) else env.task
+    parsed = parse_name(name)
+    return parsed[0] if parsed else None
+
+
+def geom_regions(model, domain: str) -> tuple[tuple[str, ...], np.ndarray]:
+    r"""The regions of a DMC scene and the region of each geom.
+
+    reacher: target = the geom ``target`` (a geom of the world body, which the task moves and sizes
+    at each episode start; DMC-Subtle's reacher_subtle only sets the task's target size, 0.015 → 0.005,
+    and keeps every name), arm = the geoms of the bodies arm, hand and finger, background = the other
+    geoms (ground, walls, and ``root``, the world's cylinder the arm turns on).
+    Any other domain: bodies = the geoms of every body but the world (what moves: the agent, and
+    objects such as ball_in_cup's ball), background = the world body's geoms.
+    Pixels that no geom covers (the skybox) are background too (``region_labels``).
+
+    Args:
+        model: the physics' ``mjModel`` (``physics.model``).
+        domain: the dm_control domain (``dmc_domain``).
+    Returns:
+        names (R,), the last one "background"; region (ngeom,) int64, each geom's index into names.
+    """
+    body = np.asarray(model.geom_bodyid, np.int64)  # (ngeom,)
+    if domain != "reacher":
+        return ("bodies", BACKGROUND), np.where(body != 0, 0, 1)
+    try:
+        target = model.name2id("target", "geom")
+        arm = [model.name2id(name, "body") for name in REACHER_ARM]
+    except Exception as exc:  # dm_control's core.Error: the reacher model changed
+        raise ToolError(f"the reacher model has no geom 'target' or bodies {', '.join(REACHER_ARM)} ({exc})") from None
+    region = np.where(np.isin(body, arm), 1, 2)
+    region[target] = 0
+    return ("target", "arm", BACKGROUND), region
+
+
+def region_labels(segmentation: np.ndarray, geom_region: np.ndarray, background: int) -> np.ndarray:
+    r"""The region of every pixel of a MuJoCo segmentation render.
+
+        label(y, x) = region[id(y, x)]  where type(y, x) = mjOBJ_GEOM,  background elsewhere
+
+    Args:
+        segmentation: (h, w, 2) int, (object id, object type) per pixel, as
+            ``physics.render(h, w, camera_id=..., segmentation=True)`` returns it ((−1, −1): no
+            object, the skybox).
+        geom_region: (ngeom,) int, each geom's region (``geom_regions``).
+        background: the index of the background region.
+    Returns:
+        (h, w) int64.
+    """
+    ids, kinds = segmentation[..., 0], segmentation[..., 1]
+    is_geom = (kinds == GEOM) & (ids >= 0) & (ids < len(geom_region))
+    return np.where(is_geom, np.asarray(geom_region)[np.where(is_geom, ids, 0)], background).astype(np.int64)
+
+
+def region_coverage(labels: np.ndarray, regions: int, supersample: int = 1) -> np.ndarray:
+    r"""c_r(y, x): the share of observation pixel (y, x) in region r, from labels at K times its size.
+
+        c_r(y, x) = (1 / K²) Σ_{a, b = 0 … K−1} [label(K y + a, K x + b) = r],   Σ_r c_r(y, x) = 1
+
+    K = 1: 0 or 1, the plain segmentation. K > 1 measures regions smaller than a pixel (reacher_subtle's
+    target is about one 64 × 64 pixel across: a pixel is labelled target only where it covers the
+    pixel's centre, in some frames none).
+
+    Args:
+        labels: (H·K, W·K) int in 0 … regions − 1 (``region_labels``).
+        regions: R.
+        supersample: K.
+    Returns:
+        (R, H, W) float32.
+    """
+    high, wide = labels.shape
+    assert high % supersample == 0 and wide % supersample == 0, f"labels {labels.shape} are not {supersample}× a size"
+    onehot = labels[None] == np.arange(regions)[:, None, None]  # (R, H·K, W·K)
+    blocks = onehot.reshape(regions, high // supersample, supersample, wide // supersample, supersample)
+    return blocks.mean(axis=(2, 4), dtype=np.float64).astype(np.float32)
+
+
+class Segmenter:
+    r"""The region coverage of a DMC env's current state, seen as its observation is: the env's own
+    camera (``DMCEnv._camera``), the observation's size, rendered ``supersample`` times larger.
+
+        segmenter = Segmenter(env, supersample=1)   # ToolError where the env is no DMC env
+        coverage = segmenter(env)                   # (R, H, W) float32, c_r of region_coverage
+
+    Attributes:
+        names: the regions (``geom_regions``); kind: "reacher" or "bodies".
+    """
+
+    def __init__(self, env, supersample: int = 1):
+        domain = dmc_domain(env)
+        if domain is None:
+            raise ToolError(f"{getattr(env, 'task', type(env).__name__)} is not a DeepMind Control task")
+        self.names, self.geom_region = geom_regions(env.physics.model, domain)
+        self.kind = "reacher" if domain == "reacher" else "bodies"
+        self.camera = env._camera  # the camera DMCEnv renders the observation with
+        self.height, self.width = env.obs_space["image"][0][:2]
+        self.supersample = int(supersample)
+        frame = env.physics.model.vis.global_  # MuJoCo's offscreen framebuffer bounds every render
+        if self.height * supersample > frame.offheight or self.width * supersample > frame.offwidth:
+            raise ToolError(f"--seg-supersample {supersample}: a {self.height * supersample} × "
+                            f"{self.width * supersample} render exceeds the model's offscreen framebuffer "
+                            f"({frame.offheight} × {frame.offwidth})")
+
+    @staticmethod
+    def largest_supersample(env) -> int:
+        """The largest K whose K-times render of the observation fits the offscreen framebuffer."""
+        frame, (height, width) = env.physics.model.vis.global_, env.obs_space["image"][0][:2]
+        return min(frame.offheight // height, frame.offwidth // width)
+
+    def segmentation(self, env) -> np.ndarray:
+        """(H·K, W·K, 2) int32 (object id, object type) of the current state."""
+        return env.physics.render(self.height * self.supersample, self.width * self.supersample,
+                                  camera_id=self.camera, segmentation=True)
+
+    def __call__(self, env) -> np.ndarray:
+        labels = region_labels(self.segmentation(env), self.geom_region, len(self.names) - 1)
+        return region_coverage(labels, len(self.names), self.supersample)
+
+
+def region_shares(score_map: np.ndarray, coverage: np.ndarray) -> dict:
+    r"""Where one saliency map's mass lies, region by region.
+
+        mass_r  = Σ_{y,x} S(y, x) c_r(y, x) / Σ_{y,x} S(y, x)    the share of the saliency mass
+        area_r  = Σ_{y,x} c_r(y, x) / (H W)                       the share of the pixels
+        ratio_r = mass_r / area_r                                 > 1: the map concentrates on r
+
+    Σ_r mass_r = Σ_r area_r = 1; a uniform map has mass_r = area_r. A map without mass (S = 0
+    everywhere) has no mass share (NaN), an empty region no ratio (NaN).
+
+    Args:
+        score_map: (H, W) S ≥ 0 at the observation's resolution (``upsample_scores``, zoom 1).
+        coverage: (R, H, W) c_r (``region_coverage``).
+    Returns:
+        dict mass, area, ratio: (R,) float64 each.
+    """
+    assert score_map.shape == coverage.shape[1:], f"map {score_map.shape} and coverage {coverage.shape} do not fit"
+    score = np.clip(np.asarray(score_map, np.float64), 0.0, None)
+    cover = np.asarray(coverage, np.float64)
+    total = score.sum()
+    area = cover.sum(axis=(1, 2)) / score.size
+    mass = (cover * score).sum(axis=(1, 2)) / total if total > 0 else np.full(len(cover), np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(area > 0, mass / np.where(area > 0, area, 1.0), np.nan)
+    return {"mass": mass, "area": area, "ratio": ratio}
+
+
+def mean_shares(shares: list[dict]) -> dict:
+    r"""The shares over the kept frames t with mass (Σ S > 0), n of them:
+
+        mass_r = (1/n) Σ_t mass_r(t),   area_r = (1/n) Σ_t area_r(t),   ratio_r = mass_r / area_r
+
+    a ratio of the means: defined where a region is empty in some frames. Returns region_shares'
+    dict, NaN everywhere when no frame has mass.
+    """
+    kept = [row for row in shares if np.isfinite(row["mass"]).all()]
+    if not kept:
+        nan = np.full(len(shares[0]["area"]), np.nan)
+        return {"mass": nan, "area": nan.copy(), "ratio": nan.copy()}
+    mass = np.mean([row["mass"] for row in kept], axis=0)
+    area = np.mean([row["area"] for row in kept], axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(area > 0, mass / np.where(area > 0, area, 1.0), np.nan)
+    return {"mass": mass, "area": area, "ratio": ratio}
+
+
+def shares_json(names, shares: dict) -> dict:
+    """{region: {mass, area, ratio}} with NaN as None (JSON's null)."""
+    def number(value):
+        return float(value) if np.isfinite(value) else None
+    return {name: {key: number(shares[key][index]) for key in ("mass", "area", "ratio")}
+            for index, name in enumerate(names)}
+
+
+def region_table(names, rows: list[dict], means: dict) -> list[str]:
+    """The lines of the printed table: one per kept frame and map, then the means; each region as
+    mass share / area share = ratio. rows: dicts step, actor, critic (``region_shares``)."""
+    def cell(shares, index):
+        mass, area, ratio = (shares[key][index] for key in ("mass", "area", "ratio"))
+        return f"{mass:9.2e}/{area:8.2e} = {ratio:6.2f}"
+    lines = [f"{'':4} {'':6} " + " ".join(name.rjust(27) for name in names)]
+    for label, entries in [(f"{row['step']:4d}", row) for row in rows] + [("mean", means)]:
+        for name in ("actor", "critic"):
+            lines.append(f"{label} {name:6} " + " ".join(cell(entries[name], k) for k in range(len(names))))
+    return lines
+
+
 # ------------------------------------------------------------------------------ command line
 def build_parser():
     parser = _common.ArgumentParser(
@@ -322,13 +547,21 @@ def build_parser():
     parser.add_argument("--chunk", type=int, default=256, help="perturbed images per batch (default 256)")
     parser.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N or auto")
     parser.add_argument("--dpi", type=int, default=100, help="resolution of the picture (default 100)")
+    parser.add_argument("--json", default=None,
+                        help="also write the numbers (per frame: peaks and, on DMC tasks, the region shares) "
+                             "to this .json file")
+    parser.add_argument("--seg-supersample", type=int, default=DEFAULT_SUPERSAMPLE, metavar="K",
+                        help="DMC tasks: render the segmentation K times the observation's size and count each "
+                             f"pixel's share of a region (default {DEFAULT_SUPERSAMPLE}, or the largest K the "
+                             "model's offscreen framebuffer fits: reacher_subtle's target is about one pixel "
+                             "at 64×64; 1: the plain segmentation at its size)")
     return parser
 
 
 def check_args(args) -> None:
-    for name in ("frames", "stride", "zoom", "chunk", "dpi"):
+    for name in ("frames", "stride", "zoom", "chunk", "dpi", "seg_supersample"):
         if getattr(args, name) < 1:
-            raise ToolError(f"--{name} must be a positive integer, got {getattr(args, name)}")
+            raise ToolError(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
     if not args.patch > 0:
         raise ToolError(f"--patch must be positive, got {args.patch}")
     if not args.sigma >= 0:
@@ -342,6 +575,7 @@ def main(argv=None) -> int:
     check_args(args)
     path = _run.check_run_folder(args.run)
     out = _run.check_out(args.out, path)
+    json_out = None if args.json is None else _run.check_out(args.json, path, (".json",), option="--json")
     cfg = _run.read_config(path)
     if cfg.obs != "pixels":
         raise ToolError(f"{path}: an --obs {cfg.obs} run; saliency perturbs images: give a pixel run (--obs pixels)")
@@ -352,7 +586,13 @@ def main(argv=None) -> int:
 
     env = _run.make_env(cfg, seed)
     try:
-        steps, episode_return = greedy_episode(agent, env, device)
+        segmenter = None
+        if dmc_domain(env) is not None:
+            supersample = args.seg_supersample
+            if supersample == DEFAULT_SUPERSAMPLE:  # the default: as much of it as the framebuffer fits
+                supersample = max(1, min(supersample, Segmenter.largest_supersample(env)))
+            segmenter = Segmenter(env, supersample)
+        steps, episode_return = greedy_episode(agent, env, device, segmenter)
     finally:
         env.close()
     print(f"{path}: {cfg.task}, rep_loss {cfg.rep_loss}, {int(agent.updates)} updates; greedy episode "
@@ -364,22 +604,58 @@ def main(argv=None) -> int:
     rssm = agent.world_model.rssm
     uniforms = gumbel_uniforms(args.samples, rssm.stoch, rssm.classes, generator)
     cols = math.ceil(width / args.stride)
-    rows = []
+    centres = grid_centres(height, args.stride), grid_centres(width, args.stride)
+    rows, records = [], []
     for index in kept_frames(len(steps), args.frames):
         step = steps[index]
         actor, critic = saliency_scores(agent, step["image"], step["state"], step["is_first"], masks,
                                         args.sigma, uniforms, args.chunk)
         rows.append({"step": index, "image": step["image"].cpu().numpy(), "actor": actor, "critic": critic})
-        peaks = [divmod(int(scores.argmax()), cols) for scores in (actor, critic)]
-        where = [f"(y {grid_centres(height, args.stride)[r]:.1f}, x {grid_centres(width, args.stride)[c]:.1f})"
-                 for r, c in peaks]
+        record = {"step": index}
+        for name, scores in (("actor", actor), ("critic", critic)):
+            r, c = divmod(int(scores.argmax()), cols)
+            record[name] = {"max": float(scores.max()), "peak": [float(centres[0][r]), float(centres[1][c])]}
+            if segmenter is not None:
+                rows[-1][f"{name}_shares"] = region_shares(upsample_scores(scores, (height, width), args.stride, 1),
+                                                           step["regions"])
+        records.append(record)
+        where = [f"(y {record[name]['peak'][0]:.1f}, x {record[name]['peak'][1]:.1f})" for name in ("actor", "critic")]
         print(f"step {index:4d}: actor S_π max {float(actor.max()):.3g} at {where[0]}, "
               f"critic S_V max {float(critic.max()):.3g} at {where[1]}")
+
+    summary = None
+    if segmenter is None:
+        note = f"no region shares: {cfg.task} is not a DeepMind Control task (no dm_control scene to segment)"
+        print(note)
+    else:
+        note = None
+        names = segmenter.names
+        shares = [{name: row[f"{name}_shares"] for name in ("actor", "critic")} for row in rows]
+        means = {name: mean_shares([frame[name] for frame in shares]) for name in ("actor", "critic")}
+        print(f"region shares ({segmenter.kind} segmentation, {segmenter.supersample}× supersampled): "
+              f"mass share / area share = ratio (> 1: the map concentrates there)")
+        for line in region_table(names, [{"step": row["step"], **frame} for row, frame in zip(rows, shares)], means):
+            print(line)
+        for record, frame in zip(records, shares):
+            for name in ("actor", "critic"):
+                record[name]["regions"] = shares_json(names, frame[name])
+        summary = {"segmentation": segmenter.kind, "names": list(names), "supersample": segmenter.supersample,
+                   "camera": int(segmenter.camera),
+                   "mean": {name: shares_json(names, means[name]) for name in ("actor", "critic")}}
+
     noise = f"{args.samples} shared noise draws" if args.samples else "posterior mode"
     title = (f"{cfg.task}, rep_loss {cfg.rep_loss}, {int(agent.updates):,} updates — saliency, "
              f"patch {args.patch:g}, blur {args.sigma:g}, stride {args.stride}, {noise}")
     _run.save_figure(draw(rows, title, args.stride, args.zoom), out, args.dpi)
     print(f"wrote {out}")
+    if json_out is not None:
+        result = {"run": str(path), "task": cfg.task, "rep_loss": cfg.rep_loss, "updates": int(agent.updates),
+                  "seed": seed, "observations": len(steps), "return": episode_return, "picture": str(out),
+                  "settings": {name: getattr(args, name) for name in ("frames", "patch", "sigma", "stride", "samples")},
+                  "frames": records, "regions": summary, "regions_note": note}
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(result, indent=1) + "\n")
+        print(f"wrote {json_out}")
     return 0
 
 
