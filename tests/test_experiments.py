@@ -392,6 +392,7 @@ def test_report_of_fake_runs_writes_the_table_and_the_figures(capsys, tmp_path):
     assert f"| {tasks[0]} | 600 [500, 700] (3/3; logged evaluation) | 200 [100, 300] (3/3; logged evaluation) |" in text
     assert f"| {tasks[1]} | 850 [800, 900] (2/3; logged evaluation) | 450 [400, 500] (2/3; logged evaluation) |" in text
     assert "11 started, 10 finished" in text  # started: 3 + 2 + 3 + 3
+    assert "One finished run only" not in text  # every arm and task has two or more
     assert "on different tasks" not in text  # both arms have finished runs on both tasks
 
 
@@ -406,6 +407,7 @@ def test_a_report_names_the_settings_its_runs_recorded(capsys, tmp_path):
         make_run(folder, tasks[0], arm, {0: 0.0, frames: 500.0}, **recorded)
     code, lines, err = run(capsys, "report", "dmc", "--scale", "cpu", "--root", tmp_path, "--reps", "50")
     assert code == 0, err
+    assert any(line.startswith("**One finished run only** (dreamer on ") and "r2 on " in line for line in lines)
     line = next(line for line in lines if line.startswith("Differences from the paper: "))
     assert "the runs' settings (their config.json): envs 4 (paper 16), lr 0.0003 (paper 4e-05), threads 1 (paper 0)." in line
     assert not any(word in line for word in ("shadow_size", "logdir", "replay_on_device", "batch_length", "--recipe"))

@@ -661,6 +661,15 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
         for result in results:  # the first run of each arm: the arm's runs share their settings
             configs.setdefault(result.arm, _common.read_config(result.path))
         lines += ["Differences from the paper: " + "; ".join(differences(grid, [], configs)) + ".", ""]
+    finished = {}
+    for result in results:
+        if result.final is not None:
+            finished[result.arm, result.task] = finished.get((result.arm, result.task), 0) + 1
+    single = sorted({f"{arm} on {task}" for (arm, task), count in finished.items() if count == 1})
+    if single:
+        lines += [f"**One finished run only** ({', '.join(single)}): the bootstrap resamples that one run, so "
+                  "its intervals have zero width and its P(X > Y) is 0 or 1 by construction; they say nothing "
+                  "about the spread over seeds until more runs finish.", ""]
     summaries = {}
     for suite, tasks in suites_of(grid.tasks).items():
         name = SUITE_NAMES.get(suite, suite)
