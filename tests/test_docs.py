@@ -192,3 +192,26 @@ def test_every_fast_form_is_listed_among_the_deviations():
     text = (ROOT / "docs" / "deviations.md").read_text()
     missing = [name for name in fast.names() if f"`{name}`" not in text]
     assert not missing, f"docs/deviations.md does not list the fast forms {missing}"
+
+
+SUBTLE = ROOT / "docs" / "run_data" / "experiments" / "cpu" / "subtle"
+SALIENCY = ROOT / "docs" / "run_data" / "experiments" / "cpu" / "saliency"
+
+
+def test_the_subtle_pilot_s_figures_are_its_run_data():
+    """docs/results.md and docs/experiments.md quote the reacher_subtle pilot's evaluations, its
+    final checkpoints' 20-episode returns and the saliency maps' region shares from the files."""
+    results, experiments = page("docs/results.md"), page("docs/experiments.md")
+    labels = {"r2": ("R2-Dreamer", "R2-Dreamer"), "dreamer": ("decoder", "DreamerV3 (decoder)")}
+    for arm, (short, long) in labels.items():
+        run = SUBTLE / arm / "reacher_subtle" / "seed0"
+        curve = " → ".join(f"{value:.1f}".removesuffix(".0") for value in eval_returns(run))
+        assert f"| {long} | {curve} |" in experiments and curve in results, (arm, curve)
+        final = json.loads((run / "evaluation.json").read_text())
+        assert final["episodes"] == 20 and f"| {long} | {curve} | {final['return']:.1f} " in experiments
+        assert f"{final['return']:.1f} ([" in results or f"{final['return']:.1f} (95 % interval [" in results
+        shares = json.loads((SALIENCY / arm / "reacher_subtle" / "seed0.json").read_text())["regions"]["mean"]
+        for kind in ("actor", "critic"):
+            cells = " | ".join(f"{shares[kind][name]['mass']:.2g} (×{shares[kind][name]['ratio']:.2g})"
+                               for name in ("target", "arm", "background"))
+            assert f"| {short} | {kind} | {cells} |" in results, (arm, kind, cells)
