@@ -84,7 +84,7 @@ CPU_SEEDS = (0, 100, 200)
 CPU = {
     # experiment      tasks                                       frames   arms
     "dmc":          (("walker_stand", "reacher_easy"),            20_000, ("r2", "dreamer")),
-    "subtle":       (("reacher_subtle",),                         50_000, ("r2", "dreamer")),
+    "subtle":       (("reacher_subtle", "cartpole_swingup_subtle"), 50_000, ("r2", "dreamer")),  # docs/experiments.md
     "metaworld":    (("mw_reach", "mw_button-press-topdown"),     20_000, ("r2", "dreamer")),
     "augmentation": (("walker_stand",),                           20_000, ("r2", "dreamerpro", "dreamerpro-noaug")),
     "batch":        (("walker_stand",),                           20_000, ("b16", "b8")),
