@@ -215,3 +215,11 @@ def test_the_subtle_pilot_s_figures_are_its_run_data():
             cells = " | ".join(f"{shares[kind][name]['mass']:.2g} (×{shares[kind][name]['ratio']:.2g})"
                                for name in ("target", "arm", "background"))
             assert f"| {short} | {kind} | {cells} |" in results, (arm, kind, cells)
+
+
+def test_the_cartpole_subtle_pilot_s_curves_are_its_run_data():
+    results, experiments = page("docs/results.md"), page("docs/experiments.md")
+    for arm, label in (("r2", "R2-Dreamer"), ("dreamer", "the decoder")):
+        run = ROOT / "docs" / "run_data" / "pilots" / "cartpole_swingup_subtle" / arm / "seed0"
+        curve = " → ".join(rounded(value, 1).removesuffix(".0") for value in eval_returns(run))
+        assert f"{label} {curve}" in experiments and f"{label} {curve}" in results, (arm, curve)
