@@ -479,8 +479,34 @@ def test_reacher_subtle_keeps_the_regions_and_its_target_is_about_a_pixel():
         env.close()
 
 
+def test_cartpole_segmentation_finds_pole_and_cart_and_the_subtle_pole_is_a_sliver():
+    areas = {}
+    for task in ("cartpole_swingup", "cartpole_swingup_subtle"):
+        env = dmc_env(task, seed=0)
+        try:
+            env.reset()
+            for _ in range(15):  # tilt the pole: hanging straight down, the thin one falls between samples
+                env.step(-np.ones(1, np.float32))
+            segmenter = saliency.Segmenter(env, saliency.Segmenter.largest_supersample(env))
+            model = env.physics.model
+            assert saliency.dmc_domain(env) == "cartpole" and segmenter.kind == "cartpole"
+            assert segmenter.names == ("pole", "cart", "background")
+            region = {model.id2name(g, "geom"): int(segmenter.geom_region[g]) for g in range(model.ngeom)}
+            assert region == {"pole_1": 0, "cart": 1, "floor": 2, "rail1": 2, "rail2": 2}
+            coverage = segmenter(env)
+            np.testing.assert_allclose(coverage.sum(0), 1.0, atol=1e-6)
+            areas[task] = coverage[0].sum(), coverage[1].sum()
+        finally:
+            env.close()
+    (pole, cart), (thin_pole, same_cart) = areas["cartpole_swingup"], areas["cartpole_swingup_subtle"]
+    assert pole > 20 and cart > 20 and same_cart == pytest.approx(cart, rel=0.05)
+    # The pole's radius is 20 times smaller: its area shrinks about as much (its length is kept),
+    # to about one 64 × 64 pixel.
+    assert 0.02 * pole < thin_pole < 0.1 * pole and 0.5 < thin_pole < 3.0
+
+
 def test_other_dmc_tasks_split_bodies_from_the_world():
-    env = dmc_env("cartpole_swingup", seed=0)
+    env = dmc_env("walker_stand", seed=0)
     try:
         env.reset()
         segmenter = saliency.Segmenter(env)

@@ -12,7 +12,8 @@ rate) compare R2-Dreamer with the decoder baseline (DreamerV3), Dreamer-InfoNCE 
 (paper §4); ``augmentation`` trains R2-Dreamer with and without ``--augment shift`` and DreamerPro
 with and without its own shift (``--shift-pad 0``: both of its views unshifted), ``batch`` trains
 R2-Dreamer at B = 16 and B = 8 (paper §5); ``saliency`` runs ``tools/saliency.py`` on the trained
-``subtle`` runs of reacher_subtle (the paper's saliency figure, §5); ``speed`` runs
+``subtle`` runs of reacher_subtle (the paper's saliency figure, §5; at the cpu scale also of
+cartpole_swingup_subtle, the miniature's second task); ``speed`` runs
 ``tools/bench.py`` for the wall-clock comparison (§4). ``distracting`` (the 20 tasks of the
 Distracting Control Suite, an optional extra; ``DISTRACTING_FLAGS``) trains R2-Dreamer, the
 decoder baseline and R2-Dreamer with ``--augment shift`` under colour and camera distraction: the
@@ -88,7 +89,7 @@ CPU = {
     "metaworld":    (("mw_reach", "mw_button-press-topdown"),     20_000, ("r2", "dreamer")),
     "augmentation": (("walker_stand",),                           20_000, ("r2", "dreamerpro", "dreamerpro-noaug")),
     "batch":        (("walker_stand",),                           20_000, ("b16", "b8")),
-    "saliency":     (("reacher_subtle",),                         None,   ("r2", "dreamer")),  # subtle's runs
+    "saliency":     (("reacher_subtle", "cartpole_swingup_subtle"), None, ("r2", "dreamer")),  # subtle's runs
     "speed":        (("walker_walk",),                            None,   ("r2", "dreamer", "dreamerpro")),
     "distracting":  (("dcs_walker_stand",),                       20_000, ("r2", "dreamer", "r2-shift")),
     "atari100k":    (("atari_boxing", "atari_breakout"),          40_000, ("r2",)),
@@ -810,34 +811,37 @@ def monitor_lines(grid: Grid, results: list, labels: dict) -> list:
 
 
 def report_saliency(grid: Grid, args, out_dir: Path) -> str:
-    jobs = [job for _, job in saliency_jobs(grid, args.root, [])]
-    made = [job for job in jobs if job.finished()]
+    jobs = saliency_jobs(grid, args.root, [])
+    made = [job for _, job in jobs if job.finished()]
     if not made:
         raise ToolError(f"no saliency pictures of the {grid.scale} scale yet: run `python tools/experiments.py "
                         f"saliency --scale {grid.scale} --local 1` once the subtle runs are finished")
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows = [[ARMS[arm][0], job.seed, f"![{arm} seed {job.seed}]({os.path.relpath(job.logdir, out_dir)})"
-             if job.finished() else "not made yet"] for arm, job in saliency_jobs(grid, args.root, [])]
     lines = [f"# saliency at the {grid.scale} scale", "", f"The paper's claim (§5): {grid.experiment.claim}.", "",
              f"{len(made)} of {len(jobs)} pictures (tools/saliency.py on the subtle runs of "
-             f"{', '.join(grid.tasks)}).", "", aggregate.markdown_table(["agent", "seed", "saliency"], rows), ""]
-    header, shares = region_rows(saliency_jobs(grid, args.root, []))
-    if shares:
-        lines += ["Where the saliency mass sits, measured from the maps: per map, the share of its mass on each "
-                  "region and, in brackets, that share over the region's share of the image (×1: no more than a "
-                  "uniform map; the mean of the kept frames, tools/saliency.py's region shares).", "",
-                  aggregate.markdown_table(header, shares), ""]
-    first = {}
-    for arm, job in saliency_jobs(grid, args.root, []):
-        if job.finished():
-            first.setdefault(arm, job)
+             f"{', '.join(grid.tasks)}).", ""]
+    first = {}  # (task, arm): the first finished picture, for the side-by-side figure
+    for task in grid.tasks:
+        of_task = [(arm, job) for arm, job in jobs if job.logdir.split(os.sep)[-2] == task]
+        rows = [[ARMS[arm][0], job.seed, f"![{arm} seed {job.seed}]({os.path.relpath(job.logdir, out_dir)})"
+                 if job.finished() else "not made yet"] for arm, job in of_task]
+        lines += [f"## {task}", "", aggregate.markdown_table(["agent", "seed", "saliency"], rows), ""]
+        header, shares = region_rows(of_task)
+        if shares:
+            lines += ["Where the saliency mass sits, measured from the maps: per map, the share of its mass on each "
+                      "region and, in brackets, that share over the region's share of the image (×1: no more than "
+                      "a uniform map; the mean of the kept frames, tools/saliency.py's region shares).", "",
+                      aggregate.markdown_table(header, shares), ""]
+        for arm, job in of_task:
+            if job.finished():
+                first.setdefault((task, arm), job)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(first), figsize=(4 * len(first), 5), squeeze=False, layout="constrained")
-    for axis, (arm, job) in zip(axes[0], first.items()):
+    for axis, ((task, arm), job) in zip(axes[0], first.items()):
         axis.imshow(plt.imread(job.logdir))
-        axis.set_title(f"{ARMS[arm][0]}, seed {job.seed}", fontsize=9)
+        axis.set_title(f"{ARMS[arm][0]}, {task}, seed {job.seed}", fontsize=9)
         axis.axis("off")
     figure = out_dir / "saliency.png"
     aggregate.save(fig, figure)

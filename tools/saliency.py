@@ -328,6 +328,8 @@ def draw(rows: list[dict], title: str, stride: int, zoom: int):
 # ------------------------------------------------------------------------------ regions (DeepMind Control)
 GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM: the object type of a segmentation pixel that a geom covers
 REACHER_ARM = ("arm", "hand", "finger")  # the bodies of the arm in dm_control's reacher.xml
+# cartpole.xml: the pole (the body DMC-Subtle thins, radius 0.045 -> 0.00225) and the cart it stands on
+CARTPOLE_BODIES = (("pole", "pole_1"), ("cart", "cart"))
 BACKGROUND = "background"
 
 
@@ -353,6 +355,9 @@ def geom_regions(model, domain: str) -> tuple[tuple[str, ...], np.ndarray]:
     at each episode start; DMC-Subtle's reacher_subtle only sets the task's target size, 0.015 → 0.005,
     and keeps every name), arm = the geoms of the bodies arm, hand and finger, background = the other
     geoms (ground, walls, and ``root``, the world's cylinder the arm turns on).
+    cartpole: pole = the geom of the body ``pole_1`` (cartpole_swingup_subtle thins it 20×: about a
+    tenth of a pixel wide at 64×64, which only a supersampled coverage resolves), cart = the cart's
+    geom, background = the world's floor and rails.
     Any other domain: bodies = the geoms of every body but the world (what moves: the agent, and
     objects such as ball_in_cup's ball), background = the world body's geoms.
     Pixels that no geom covers (the skybox) are background too (``region_labels``).
@@ -364,6 +369,15 @@ def geom_regions(model, domain: str) -> tuple[tuple[str, ...], np.ndarray]:
         names (R,), the last one "background"; region (ngeom,) int64, each geom's index into names.
     """
     body = np.asarray(model.geom_bodyid, np.int64)  # (ngeom,)
+    if domain == "cartpole":
+        try:
+            ids = [model.name2id(name, "body") for _, name in CARTPOLE_BODIES]
+        except Exception as exc:  # dm_control's core.Error: the cartpole model changed
+            raise ToolError(f"the cartpole model has no bodies {', '.join(n for _, n in CARTPOLE_BODIES)} ({exc})") from None
+        region = np.full(body.shape, len(ids), np.int64)
+        for index, body_id in enumerate(ids):
+            region[body == body_id] = index
+        return (*(name for name, _ in CARTPOLE_BODIES), BACKGROUND), region
     if domain != "reacher":
         return ("bodies", BACKGROUND), np.where(body != 0, 0, 1)
     try:
@@ -426,7 +440,7 @@ class Segmenter:
         coverage = segmenter(env)                   # (R, H, W) float32, c_r of region_coverage
 
     Attributes:
-        names: the regions (``geom_regions``); kind: "reacher" or "bodies".
+        names: the regions (``geom_regions``); kind: "reacher", "cartpole" or "bodies".
     """
 
     def __init__(self, env, supersample: int = 1):
@@ -434,7 +448,7 @@ class Segmenter:
         if domain is None:
             raise ToolError(f"{getattr(env, 'task', type(env).__name__)} is not a DeepMind Control task")
         self.names, self.geom_region = geom_regions(env.physics.model, domain)
-        self.kind = "reacher" if domain == "reacher" else "bodies"
+        self.kind = domain if domain in ("reacher", "cartpole") else "bodies"
         self.camera = env._camera  # the camera DMCEnv renders the observation with
         self.height, self.width = env.obs_space["image"][0][:2]
         self.supersample = int(supersample)
