@@ -132,6 +132,12 @@ def test_figure_panels_bands_and_references(tmp_path):
     assert [list(line.get_xdata()) for line in walker.get_lines()] == [[10_000], [0, 20_000], [0, 10_000]]
     labels = [text.get_text() for text in fig.legends[0].get_texts()]
     assert labels == ["R2-Dreamer (this code)", "DreamerV3 (published)", "DrQ-v2 (published)"]
+    # --seeds: each seed's own curve after the mean, thin, in the agent's colour
+    each = plot.make_figure(panels, plot.read_reference(), plot.REFERENCE_METHODS, seeds=True)
+    [walker] = [axis for axis in each.axes if axis.get_title() == "walker_walk"]
+    mean, *own = walker.get_lines()[2:]
+    assert [list(line.get_ydata()) for line in own] == [[10.0, 30.0], [20.0]]
+    assert all(line.get_color() == mean.get_color() and line.get_linewidth() < mean.get_linewidth() for line in own)
     # another metric: no reference band (the published curves are returns)
     runs[0].records.append({"step": 5000, "train/loss/r2": 0.5})
     panels, left_out = plot.group_runs(runs, "train/loss/r2", 0)

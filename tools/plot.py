@@ -15,7 +15,8 @@ the ``step`` of metrics.jsonl): ``eval/return`` for DMC, ``eval/success`` (the s
 episodes that succeeded, as a success rate) for Meta-World tasks (``mw_*``); ``--metric KEY``
 plots any other key of metrics.jsonl (``train/loss/r2``, ``episode/return``, …) for every
 panel. Several records of one seed at one frame (``episode/return`` of parallel envs) are
-averaged first. The line is the mean over seeds, the band their min–max.
+averaged first. The line is the mean over seeds, the band their min–max; ``--seeds`` adds each seed's own
+curve as a thin line.
 
 **Runs in progress**: seeds of different lengths are fine. At each frame the mean and the band
 are taken over the seeds that have a point at that frame, so the end of a curve may rest on
@@ -302,11 +303,11 @@ def panel_title(task: str, obs: str) -> str:
 
 
 def make_figure(panels: dict, references: dict, methods: tuple, columns: int = 4, xlim: str = "all",
-                labels: dict | None = None):
+                labels: dict | None = None, seeds: bool = False):
     """The matplotlib figure (Agg backend): one panel per (task, obs); per agent the mean over
-    seeds and the min–max band; the reference bands of ``methods`` where the panel's task has
-    them and the panel shows eval/return. ``labels``: legend names of agents ({agent: name};
-    the others get ``agent_label``)."""
+    seeds and the min–max band (with ``seeds``, also each seed's own curve as a thin line); the
+    reference bands of ``methods`` where the panel's task has them and the panel shows
+    eval/return. ``labels``: legend names of agents ({agent: name}; the others get ``agent_label``)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -343,6 +344,8 @@ def make_figure(panels: dict, references: dict, methods: tuple, columns: int = 4
             axis.fill_between(curve.frames, curve.low, curve.high, color=color, alpha=0.25, linewidth=0)
             line, = axis.plot(curve.frames, curve.mean, color=color, linewidth=1.6,
                               marker="o" if len(curve.frames) <= 30 else None, markersize=3)
+            for points in groups[agent].seeds if seeds else ():
+                axis.plot(list(points), list(points.values()), color=color, linewidth=0.7, alpha=0.6)
             handles.setdefault((labels or {}).get(agent) or agent_label(agent), line)
         axis.set_title(panel_title(task, obs), fontsize=10)
         axis.set_xlabel("frames", fontsize=9)
@@ -365,10 +368,10 @@ def make_figure(panels: dict, references: dict, methods: tuple, columns: int = 4
 
 
 def plot(panels: dict, references: dict, methods: tuple, out: Path, columns: int = 4, dpi: int = 100,
-         xlim: str = "all") -> None:
+         xlim: str = "all", seeds: bool = False) -> None:
     """Write ``make_figure``'s figure to ``out``."""
     import matplotlib.pyplot as plt
-    fig = make_figure(panels, references, methods, columns, xlim)
+    fig = make_figure(panels, references, methods, columns, xlim, seeds=seeds)
     try:
         fig.savefig(out, dpi=dpi)
     except (OSError, ValueError) as exc:
@@ -455,6 +458,8 @@ def parse_args(argv=None):
                              "metrics logged at frames that differ between seeds; default 0: exact frames)")
     parser.add_argument("--xlim", default="all", choices=("all", "runs"),
                         help="x range: all (runs and the whole reference curve) or runs (up to the runs' last frame)")
+    parser.add_argument("--seeds", action="store_true",
+                        help="also draw each seed's own curve (a thin line of its agent's colour)")
     parser.add_argument("--columns", type=int, default=4, help="panels per row (default 4)")
     parser.add_argument("--dpi", type=int, default=100, help="figure resolution (default 100)")
     args = parser.parse_args(argv)
@@ -486,7 +491,7 @@ def main(argv=None) -> int:
         _common.warn(f"{run.path}: no {key!r} in metrics.jsonl yet, left out")
     methods = () if args.reference == "none" else REFERENCE_METHODS if args.reference == "all" else (args.reference,)
     references = read_reference() if methods else {}
-    plot(panels, references, methods, out, columns=args.columns, dpi=args.dpi, xlim=args.xlim)
+    plot(panels, references, methods, out, columns=args.columns, dpi=args.dpi, xlim=args.xlim, seeds=args.seeds)
     print(table(panels, references, methods))
     for line in crafter_lines(runs):
         print(line)
