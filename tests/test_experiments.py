@@ -113,6 +113,11 @@ def test_dry_run_at_the_cpu_scale_lists_the_table_and_prints_what_differs(name, 
     assert "what differs from the paper" in err
     if name != "speed":
         assert "seeds: 0,100,200 (the paper's: 0,100,200,300,400)" in err
+    paper_tasks = experiments.expand(experiments.EXPERIMENTS[name].tasks)
+    added = [task for task in tasks if task not in paper_tasks]  # saliency: the miniature's cartpole
+    if list(tasks) != paper_tasks:
+        kept = f"({len(tasks) - len(added)} of the paper's {len(paper_tasks)}"
+        assert f"tasks: {', '.join(tasks)} {kept}" + (f"; {', '.join(added)} not among them)" if added else ")") in err
     if experiments.EXPERIMENTS[name].kind == "train":
         assert all(f" {shlex.join(experiments.CPU_TRAIN_FLAGS)} --steps {frames} " in line for line in lines)
         assert f"frames: {frames:,} per run (the paper's: {experiments.EXPERIMENTS[name].paper_frames:,})" in err

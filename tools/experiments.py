@@ -445,7 +445,9 @@ def differences(grid: Grid, extra: list, configs: dict | None = None) -> list:
         paper_tasks, paper_arms = expand(experiment.tasks), list(experiment.arms)
         cpu_tasks, _, cpu_arms = CPU[grid.name]
         if list(cpu_tasks) != paper_tasks:
-            lines.append(f"tasks: {', '.join(cpu_tasks)} ({len(cpu_tasks)} of the paper's {len(paper_tasks)})")
+            kept, added = [t for t in cpu_tasks if t in paper_tasks], [t for t in cpu_tasks if t not in paper_tasks]
+            lines.append(f"tasks: {', '.join(cpu_tasks)} ({len(kept)} of the paper's {len(paper_tasks)}"
+                         + (f"; {', '.join(added)} not among them" if added else "") + ")")
         if list(cpu_arms) != paper_arms:
             lines.append(f"agents: {', '.join(cpu_arms)} (the paper's: {', '.join(paper_arms)})")
         if experiment.kind != "speed":
