@@ -223,3 +223,31 @@ def test_the_cartpole_subtle_pilot_s_curves_are_its_run_data():
         run = ROOT / "docs" / "run_data" / "pilots" / "cartpole_swingup_subtle" / arm / "seed0"
         curve = " → ".join(rounded(value, 1).removesuffix(".0") for value in eval_returns(run))
         assert f"{label} {curve}" in experiments and f"{label} {curve}" in results, (arm, curve)
+
+
+def test_the_cartpole_subtle_runs_figures_are_their_run_data():
+    """docs/results.md's cartpole_swingup_subtle table quotes every finished run in run_data (its
+    evaluations, its final checkpoint's 20 episodes), its saliency table the maps' region shares,
+    and the README the final returns with their intervals."""
+    results, readme = page("docs/results.md"), page("README.md")
+    labels = {"r2": "R2-Dreamer", "dreamer": "decoder"}
+    runs = sorted(SUBTLE.glob("*/cartpole_swingup_subtle/seed*"))
+    assert {run.parts[-3] for run in runs} == set(labels)
+    for run in runs:
+        arm, seed = run.parts[-3], int(run.name.removeprefix("seed"))
+        curve = " → ".join(rounded(value, 1) if rounded(value, 1) != "0.0" else "0" for value in eval_returns(run))
+        final = json.loads((run / "evaluation.json").read_text())
+        low, high = (rounded(bound, 1) for bound in final["return_ci95"])
+        assert final["episodes"] == 20 and final["frames"] == 50_000
+        row = (f"| {labels[arm]}, seed {seed} | {curve} | {rounded(final['return'], 1)} "
+               f"(std {rounded(final['return_std'], 1)}; 95 % interval [{low}, {high}]) |")
+        assert row in results, row
+        if seed == 0:
+            assert f"{rounded(final['return'], 1)} [{low}, {high}]" in readme, (arm, seed)
+        pictures = SALIENCY / arm / "cartpole_swingup_subtle" / f"seed{seed}.json"
+        if pictures.exists():
+            shares = json.loads(pictures.read_text())["regions"]["mean"]
+            for kind in ("actor", "critic"):
+                cells = " | ".join(f"{shares[kind][name]['mass']:.2g} (×{shares[kind][name]['ratio']:.2g})"
+                                   for name in ("pole", "cart", "background"))
+                assert f"| {labels[arm]} | {kind} | {cells} |" in results, (arm, kind, cells)

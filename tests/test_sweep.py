@@ -350,3 +350,19 @@ def test_local_jobs_share_the_cores_out(monkeypatch):
     assert "export OMP_NUM_THREADS=1" in sweep.local_setup(8)
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     assert "export OMP_NUM_THREADS=3" in sweep.local_setup(2)
+
+
+def test_a_busy_cpu_gets_a_note_when_the_jobs_take_every_core(monkeypatch):
+    """Two --local 1 sweeps side by side on 2 cores each run 2-thread jobs: the second is told."""
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.6, 1.0, 0.5))
+    note = sweep.busy_cores_note(1)
+    assert note.startswith("note: the CPU is already busy (load 1.6 on 2 cores) and these 1 job(s) at once take "
+                           "2 thread(s) each") and "OMP_NUM_THREADS=1" in note and "--local N" in note
+    assert sweep.busy_cores_note(2) is not None  # 1 thread each, both cores
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert sweep.busy_cores_note(1) is None  # one thread beside the busy core
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.3, 1.0, 0.5))
+    assert sweep.busy_cores_note(1) is None  # an idle machine

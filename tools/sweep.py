@@ -317,9 +317,28 @@ def local_setup(parallel: int = 1) -> list:
     return lines + [f"export OMP_NUM_THREADS={shlex.quote(threads)}"]
 
 
+def busy_cores_note(parallel: int) -> str | None:
+    """A note when the jobs' threads (``local_setup``'s OMP_NUM_THREADS × ``parallel``) take every
+    core while other work already keeps one busy (the 1-minute load average ≥ 1): two sweeps of
+    ``--local 1`` side by side on two cores ran at 2-thread updates each and made about a fifth
+    of the frames per second of one sweep of ``--local 2``. None otherwise."""
+    cores = os.cpu_count() or 1
+    threads = int(local_setup(parallel)[-1].split("=", 1)[1].strip("'") or 1)
+    load = os.getloadavg()[0]
+    if cores < 2 or threads * parallel < cores or load < 1.0:
+        return None
+    return (f"note: the CPU is already busy (load {load:.1f} on {cores} cores) and these {parallel} job(s) at "
+            f"once take {threads} thread(s) each, every core; beside that work each runs several times slower: "
+            f"run all the jobs in one command with --local N, or give these fewer threads (OMP_NUM_THREADS=1) "
+            f"or fewer jobs at once")
+
+
 def run_local(jobs: list, parallel: int, folder: Path, time_min: float | None, signal_delay: int,
               max_timeouts: int, poll_s: float = 1.0) -> int:
     """Run the jobs through submitit's LocalExecutor, ``parallel`` at once; 0 when all finished."""
+    note = busy_cores_note(parallel)
+    if note:
+        print(note, file=sys.stderr, flush=True)
     executor = submitit.LocalExecutor(folder=str(folder), max_num_timeout=max_timeouts)
     executor.update_parameters(timeout_min=time_min or LOCAL_NO_LIMIT_MIN, signal_delay_s=signal_delay,
                                setup=local_setup(parallel))
