@@ -236,11 +236,15 @@ def test_the_cartpole_subtle_runs_figures_are_their_run_data():
     for run in runs:
         arm, seed = run.parts[-3], int(run.name.removeprefix("seed"))
         curve = " → ".join(rounded(value, 1) if rounded(value, 1) != "0.0" else "0" for value in eval_returns(run))
+        row = f"| {labels[arm]}, seed {seed} | {curve} | "
+        assert row in results, row
+        if not (run / "evaluation.json").exists():  # not re-evaluated yet: the table says so
+            assert f"{row}not evaluated yet |" in results, row
+            continue
         final = json.loads((run / "evaluation.json").read_text())
         low, high = (rounded(bound, 1) for bound in final["return_ci95"])
         assert final["episodes"] == 20 and final["frames"] == 50_000
-        row = (f"| {labels[arm]}, seed {seed} | {curve} | {rounded(final['return'], 1)} "
-               f"(std {rounded(final['return_std'], 1)}; 95 % interval [{low}, {high}]) |")
+        row += f"{rounded(final['return'], 1)} (std {rounded(final['return_std'], 1)}; 95 % interval [{low}, {high}]) |"
         assert row in results, row
         if seed == 0:
             assert f"{rounded(final['return'], 1)} [{low}, {high}]" in readme, (arm, seed)
