@@ -664,11 +664,11 @@ def report_train(grid: Grid, args, out_dir: Path) -> str:
         for result in results:  # the first run of each arm: the arm's runs share their settings
             configs.setdefault(result.arm, _common.read_config(result.path))
         lines += ["Differences from the paper: " + "; ".join(differences(grid, [], configs)) + ".", ""]
-    finished = {}
+    counts = {}  # (arm, task): finished runs
     for result in results:
         if result.final is not None:
-            finished[result.arm, result.task] = finished.get((result.arm, result.task), 0) + 1
-    single = sorted({f"{arm} on {task}" for (arm, task), count in finished.items() if count == 1})
+            counts[result.arm, result.task] = counts.get((result.arm, result.task), 0) + 1
+    single = sorted({f"{arm} on {task}" for (arm, task), count in counts.items() if count == 1})
     if single:
         lines += [f"**One finished run only** ({', '.join(single)}): the bootstrap resamples that one run, so "
                   "its intervals have zero width and its P(X > Y) is 0 or 1 by construction; they say nothing "
@@ -824,7 +824,7 @@ def report_saliency(grid: Grid, args, out_dir: Path) -> str:
              f"{', '.join(grid.tasks)}).", ""]
     first = {}  # (task, arm): the first finished picture, for the side-by-side figure
     for task in grid.tasks:
-        of_task = [(arm, job) for arm, job in jobs if job.logdir.split(os.sep)[-2] == task]
+        of_task = [(arm, job) for arm, job in jobs if Path(job.logdir).parent.name == task]  # ARM/TASK/seedS.png
         rows = [[ARMS[arm][0], job.seed, f"![{arm} seed {job.seed}]({os.path.relpath(job.logdir, out_dir)})"
                  if job.finished() else "not made yet"] for arm, job in of_task]
         lines += [f"## {task}", "", aggregate.markdown_table(["agent", "seed", "saliency"], rows), ""]

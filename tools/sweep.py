@@ -313,8 +313,12 @@ def local_setup(parallel: int = 1) -> list:
     cores spin against each other, and a small update then runs several times slower."""
     value = os.environ.get("CUDA_VISIBLE_DEVICES")
     lines = ["unset CUDA_VISIBLE_DEVICES"] if value is None else [f"export CUDA_VISIBLE_DEVICES={shlex.quote(value)}"]
-    threads = os.environ.get("OMP_NUM_THREADS") or str(max(1, (os.cpu_count() or 1) // max(1, parallel)))
-    return lines + [f"export OMP_NUM_THREADS={shlex.quote(threads)}"]
+    return lines + [f"export OMP_NUM_THREADS={shlex.quote(local_threads(parallel))}"]
+
+
+def local_threads(parallel: int) -> str:
+    """Each local job's OMP_NUM_THREADS: the user's, or the cores shared out among ``parallel`` jobs."""
+    return os.environ.get("OMP_NUM_THREADS") or str(max(1, (os.cpu_count() or 1) // max(1, parallel)))
 
 
 def busy_cores_note(parallel: int) -> str | None:
@@ -323,7 +327,7 @@ def busy_cores_note(parallel: int) -> str | None:
     ``--local 1`` side by side on two cores ran at 2-thread updates each and made about a fifth
     of the frames per second of one sweep of ``--local 2``. None otherwise."""
     cores = os.cpu_count() or 1
-    threads = int(local_setup(parallel)[-1].split("=", 1)[1].strip("'") or 1)
+    threads = int(local_threads(parallel)) if local_threads(parallel).isdigit() else 1
     load = os.getloadavg()[0]
     if cores < 2 or threads * parallel < cores or load < 1.0:
         return None
