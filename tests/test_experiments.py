@@ -558,21 +558,22 @@ def test_report_of_the_benchmark_and_of_the_saliency_pictures(capsys, tmp_path):
     code, lines, err = run(capsys, "report", "saliency", "--scale", "cpu", "--root", tmp_path)
     assert code == 0, err
     rows = [line for line in lines if line.startswith("| R2-Dreamer |") and "×" in line]
-    assert rows == ["| R2-Dreamer | 0 | 0.02 (×20.0) | 0.50 (×50.0) | 0.48 (×0.5) | 0.02 (×20.0) | 0.50 (×50.0) | 0.48 (×0.5) |",
-                         "| R2-Dreamer | 100 | 0.04 (×40.0) | 0.30 (×30.0) | 0.66 (×0.7) | 0.04 (×40.0) | 0.30 (×30.0) | 0.66 (×0.7) |",
-                         "| R2-Dreamer | mean of 2 | 0.03 (×30.0) | 0.40 (×40.0) | 0.57 (×0.6) | 0.03 (×30.0) | 0.40 (×40.0) | 0.57 (×0.6) |"]
+    assert rows == ["| R2-Dreamer | 0 | 0.02 (×20) | 0.5 (×50) | 0.48 (×0.49) | 0.02 (×20) | 0.5 (×50) | 0.48 (×0.49) |",
+                    "| R2-Dreamer | 100 | 0.04 (×40) | 0.3 (×30) | 0.66 (×0.67) | 0.04 (×40) | 0.3 (×30) | 0.66 (×0.67) |",
+                    "| R2-Dreamer | mean of 2 | 0.03 (×30) | 0.4 (×40) | 0.57 (×0.58) | 0.03 (×30) | 0.4 (×40) | 0.57 (×0.58) |"]
     assert "| agent | seed | actor target | actor arm | actor background | critic target | critic arm | critic background |" in lines
     # A second task gets its own section, with its own regions (cartpole: the pole, the cart).
     pole = tmp_path / "cpu" / "saliency" / "dreamer" / "cartpole_swingup_subtle" / "seed0.png"
     pole.parent.mkdir(parents=True)
     plt.imsave(pole, np.zeros((20, 10, 3)))
-    shares = {"pole": {"mass": 0.01, "area": 0.001, "ratio": 10.0}, "cart": {"mass": 0.2, "area": 0.02, "ratio": 10.0},
-              "background": {"mass": 0.79, "area": 0.979, "ratio": 0.79 / 0.979}}
+    shares = {"pole": {"mass": 0.0011, "area": 0.00033, "ratio": 3.3}, "cart": {"mass": 0.2, "area": 0.02, "ratio": 10.0},
+              "background": {"mass": 0.7989, "area": 0.97967, "ratio": 0.7989 / 0.97967}}
     pole.with_suffix(".json").write_text(json.dumps({"regions": {"names": ["pole", "cart", "background"],
                                                                  "mean": {"actor": shares, "critic": shares}}}))
     code, lines, err = run(capsys, "report", "saliency", "--scale", "cpu", "--root", tmp_path)
     assert code == 0, err
     assert lines.index("## reacher_subtle") < lines.index("## cartpole_swingup_subtle")
     assert "| agent | seed | actor pole | actor cart | actor background | critic pole | critic cart | critic background |" in lines
-    assert "| DreamerV3 (decoder) | 0 | 0.01 (×10.0) | 0.20 (×10.0) | 0.79 (×0.8) | 0.01 (×10.0) | 0.20 (×10.0) | 0.79 (×0.8) |" in lines
+    # A pole's share of the mass keeps its digits (two significant ones), not a fixed 0.00.
+    assert "| DreamerV3 (decoder) | 0 | 0.0011 (×3.3) | 0.2 (×10) | 0.8 (×0.82) | 0.0011 (×3.3) | 0.2 (×10) | 0.8 (×0.82) |" in lines
     assert f"3 of {cpu_runs('saliency')} pictures" in "\n".join(lines)

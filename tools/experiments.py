@@ -379,10 +379,11 @@ def _mean(values: list):
 
 
 def share_text(cell: dict) -> str:
-    """"mass share (× ratio)": 0.31 (×15.2); — where a region was empty."""
+    """"mass share (× ratio)" to two significant digits: 0.31 (×15), 0.0011 (×3.3) for a region
+    as thin as a subtle task's pole (fixed decimals would print 0.00); — where a region was empty."""
     if cell.get("mass") is None or cell.get("ratio") is None:
         return "—"
-    return f"{cell['mass']:.2f} (×{cell['ratio']:.1f})"
+    return f"{cell['mass']:.2g} (×{cell['ratio']:.2g})"
 
 
 def speed_jobs(grid: Grid, root: str, extra: list) -> list:
