@@ -297,6 +297,8 @@ def intervals_figure(summaries: dict, labels: dict | None = None):
             axis.set_title(f"{suite}: {metric}" if len(summaries) > 1 else metric, fontsize=9)
             axis.tick_params(labelsize=8)
             axis.grid(axis="x", alpha=0.3, linewidth=0.5)
+            axis.use_sticky_edges = False  # a bar's edge would pin the axis: an interval flush with the frame
+            axis.margins(x=0.05)
             axis.invert_yaxis()
     fig.supxlabel("normalised score (DMC return / 1000, Meta-World success rate); bars: 95 % CI", fontsize=8)
     return fig
