@@ -227,8 +227,8 @@ def test_the_cartpole_subtle_pilot_s_curves_are_its_run_data():
 
 def test_the_cartpole_subtle_runs_figures_are_their_run_data():
     """docs/results.md's cartpole_swingup_subtle table quotes every finished run in run_data (its
-    evaluations, its final checkpoint's 20 episodes), its saliency table the maps' region shares,
-    and the README the final returns with their intervals."""
+    evaluations, its final checkpoint's 20 episodes), and the README seed 0's final returns with
+    their intervals."""
     results, readme = page("docs/results.md"), page("README.md")
     labels = {"r2": "R2-Dreamer", "dreamer": "decoder"}
     runs = sorted(SUBTLE.glob("*/cartpole_swingup_subtle/seed*"))
@@ -248,10 +248,22 @@ def test_the_cartpole_subtle_runs_figures_are_their_run_data():
         assert row in results, row
         if seed == 0:
             assert f"{rounded(final['return'], 1)} [{low}, {high}]" in readme, (arm, seed)
-        pictures = SALIENCY / arm / "cartpole_swingup_subtle" / f"seed{seed}.json"
-        if pictures.exists():
-            shares = json.loads(pictures.read_text())["regions"]["mean"]
-            for kind in ("actor", "critic"):
-                cells = " | ".join(f"{shares[kind][name]['mass']:.2g} (×{shares[kind][name]['ratio']:.2g})"
-                                   for name in ("pole", "cart", "background"))
-                assert f"| {labels[arm]} | {kind} | {cells} |" in results, (arm, kind, cells)
+
+
+def test_the_saliency_report_is_rebuilt_from_run_data_and_quoted_by_results_md(tmp_path, capsys):
+    """docs/reports/cpu/saliency's region shares are what `tools/experiments.py report saliency`
+    builds from the pictures' numbers in run_data today, and docs/results.md quotes every
+    cartpole_swingup_subtle row of them (each seed and each arm's mean)."""
+    from tools import experiments
+    args = ["report", "saliency", "--scale", "cpu", "--root", str(RUN_DATA / "experiments"), "--out", str(tmp_path)]
+    code = experiments._common.run_tool(experiments.main, args)
+    capsys.readouterr()
+    assert code == 0
+    shares = lambda text: [line for line in text.splitlines() if line.startswith("| ") and "×" in line]  # noqa: E731
+    fresh = (tmp_path / "saliency.md").read_text()
+    assert shares(fresh) == shares((ROOT / "docs" / "reports" / "cpu" / "saliency" / "saliency.md").read_text())
+    cartpole = fresh.split("## cartpole_swingup_subtle")[1]
+    results = page("docs/results.md")
+    assert len(shares(cartpole)) >= 4  # both arms' seed 0 and their means at least
+    for row in shares(cartpole):
+        assert row in results, row
