@@ -573,6 +573,9 @@ def test_report_of_the_benchmark_and_of_the_saliency_pictures(capsys, tmp_path):
     code, lines, err = run(capsys, "report", "saliency", "--scale", "cpu", "--root", tmp_path)
     assert code == 0, err
     assert lines.index("## reacher_subtle") < lines.index("## cartpole_swingup_subtle")
+    for task in ("reacher_subtle", "cartpole_swingup_subtle"):  # every seed's picture of a task in one figure
+        assert (tmp_path / "cpu" / "saliency" / "report" / f"saliency_{task}.png").is_file()
+        assert f"![every picture of {task}: a row per agent, a column per seed](saliency_{task}.png)" in lines
     assert "| agent | seed | actor pole | actor cart | actor background | critic pole | critic cart | critic background |" in lines
     # A pole's share of the mass keeps its digits (two significant ones), not a fixed 0.00.
     assert "| DreamerV3 (decoder) | 0 | 0.0011 (×3.3) | 0.2 (×10) | 0.8 (×0.82) | 0.0011 (×3.3) | 0.2 (×10) | 0.8 (×0.82) |" in lines

@@ -823,6 +823,9 @@ def report_saliency(grid: Grid, args, out_dir: Path) -> str:
     lines = [f"# saliency at the {grid.scale} scale", "", f"The paper's claim (§5): {grid.experiment.claim}.", "",
              f"{len(made)} of {len(jobs)} pictures (tools/saliency.py on the subtle runs of "
              f"{', '.join(grid.tasks)}).", ""]
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
     first = {}  # (task, arm): the first finished picture, for the side-by-side figure
     for task in grid.tasks:
         of_task = [(arm, job) for arm, job in jobs if Path(job.logdir).parent.name == task]  # ARM/TASK/seedS.png
@@ -835,12 +838,12 @@ def report_saliency(grid: Grid, args, out_dir: Path) -> str:
                       "region and, in brackets, that share over the region's share of the image (×1: no more than "
                       "a uniform map; the mean of the kept frames, tools/saliency.py's region shares).", "",
                       aggregate.markdown_table(header, shares), ""]
+        every_seed = task_figure(plt, of_task, out_dir / f"saliency_{task}.png")
+        if every_seed:
+            lines += [f"![every picture of {task}: a row per agent, a column per seed]({every_seed.name})", ""]
         for arm, job in of_task:
             if job.finished():
                 first.setdefault((task, arm), job)
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(first), figsize=(4 * len(first), 5), squeeze=False, layout="constrained")
     for axis, ((task, arm), job) in zip(axes[0], first.items()):
         axis.imshow(plt.imread(job.logdir))
@@ -850,6 +853,28 @@ def report_saliency(grid: Grid, args, out_dir: Path) -> str:
     aggregate.save(fig, figure)
     lines += [f"![saliency of each agent side by side]({figure.name})", ""]
     return "\n".join(lines)
+
+
+def task_figure(plt, of_task: list, path: Path) -> Path | None:
+    """Every finished picture of one task in one figure, a row per agent and a column per seed
+    (a seed not drawn yet says so); None when the task has no picture yet."""
+    arms = list(dict.fromkeys(arm for arm, job in of_task if job.finished()))
+    if not arms:
+        return None
+    seeds = sorted({job.seed for _, job in of_task})
+    fig, axes = plt.subplots(len(arms), len(seeds), figsize=(3.2 * len(seeds), 4.7 * len(arms)), squeeze=False,
+                             layout="constrained")
+    for row, arm in zip(axes, arms):
+        for axis, seed in zip(row, seeds):
+            axis.axis("off")
+            job = next((job for name, job in of_task if name == arm and job.seed == seed), None)
+            if job is not None and job.finished():
+                axis.imshow(plt.imread(job.logdir))
+                axis.set_title(f"{ARMS[arm][0]}, seed {seed}", fontsize=9)
+            else:
+                axis.set_title(f"{ARMS[arm][0]}, seed {seed}: not made yet", fontsize=9)
+    aggregate.save(fig, path)
+    return path
 
 
 def report_speed(grid: Grid, args, out_dir: Path) -> str:
