@@ -838,7 +838,7 @@ def report_saliency(grid: Grid, args, out_dir: Path) -> str:
                       "region and, in brackets, that share over the region's share of the image (×1: no more than "
                       "a uniform map; the mean of the kept frames, tools/saliency.py's region shares).", "",
                       aggregate.markdown_table(header, shares), ""]
-        every_seed = task_figure(plt, of_task, out_dir / f"saliency_{task}.png")
+        every_seed = task_figure(of_task, out_dir / f"saliency_{task}.png")
         if every_seed:
             lines += [f"![every picture of {task}: a row per agent, a column per seed]({every_seed.name})", ""]
         for arm, job in of_task:
@@ -855,9 +855,11 @@ def report_saliency(grid: Grid, args, out_dir: Path) -> str:
     return "\n".join(lines)
 
 
-def task_figure(plt, of_task: list, path: Path) -> Path | None:
+def task_figure(of_task: list, path: Path) -> Path | None:
     """Every finished picture of one task in one figure, a row per agent and a column per seed
     (a seed not drawn yet says so); None when the task has no picture yet."""
+    import matplotlib.pyplot as plt  # the Agg backend: report_saliency chose it
+
     arms = list(dict.fromkeys(arm for arm, job in of_task if job.finished()))
     if not arms:
         return None
