@@ -227,9 +227,9 @@ def test_the_cartpole_subtle_pilot_s_curves_are_its_run_data():
 
 def test_the_cartpole_subtle_runs_figures_are_their_run_data():
     """docs/results.md's cartpole_swingup_subtle table quotes every finished run in run_data (its
-    evaluations, its final checkpoint's 20 episodes), and the README seed 0's final returns with
-    their intervals."""
-    results, readme = page("docs/results.md"), page("README.md")
+    evaluations, its final checkpoint's 20 episodes); the README quotes the report built from them
+    (the next test)."""
+    results = page("docs/results.md")
     labels = {"r2": "R2-Dreamer", "dreamer": "decoder"}
     runs = sorted(SUBTLE.glob("*/cartpole_swingup_subtle/seed*"))
     assert {run.parts[-3] for run in runs} == set(labels)
@@ -246,8 +246,28 @@ def test_the_cartpole_subtle_runs_figures_are_their_run_data():
         assert final["episodes"] == 20 and final["frames"] == 50_000
         row += f"{rounded(final['return'], 1)} (std {rounded(final['return_std'], 1)}; 95 % interval [{low}, {high}]) |"
         assert row in results, row
-        if seed == 0:
-            assert f"{rounded(final['return'], 1)} [{low}, {high}]" in readme, (arm, seed)
+
+
+def test_the_subtle_report_is_rebuilt_from_run_data_and_quoted_by_the_docs(tmp_path, capsys):
+    """docs/reports/cpu/subtle is what `tools/experiments.py report subtle` builds from run_data
+    today (every table line), and docs/results.md and the README quote its IQM of each arm and its
+    P(R2 > decoder), each with its interval, as the report prints them."""
+    from tools import experiments
+    args = ["report", "subtle", "--scale", "cpu", "--root", str(RUN_DATA / "experiments"),
+            "--tasks", "cartpole_swingup_subtle", "--out", str(tmp_path)]
+    code = experiments._common.run_tool(experiments.main, args)
+    capsys.readouterr()
+    assert code == 0
+    fresh = [line for line in (tmp_path / "subtle.md").read_text().splitlines() if line.startswith("| ")]
+    committed = (ROOT / "docs" / "reports" / "cpu" / "subtle" / "subtle.md").read_text().splitlines()
+    assert fresh == [line for line in committed if line.startswith("| ")]
+    cells = [[cell.strip() for cell in line.strip("|").split("|")] for line in fresh]
+    iqm = {row[0]: row[3] for row in cells if len(row) == 7 and row[0] in ("R2-Dreamer", "DreamerV3 (decoder)")}
+    chance = [row[3] for row in cells if row[:2] == ["R2-Dreamer", "DreamerV3 (decoder)"]]
+    assert len(iqm) == 2 and len(chance) == 1
+    results, readme = page("docs/results.md"), page("README.md")
+    for figure in (*iqm.values(), *chance):
+        assert figure in results and figure in readme, figure
 
 
 def test_the_saliency_report_is_rebuilt_from_run_data_and_quoted_by_results_md(tmp_path, capsys):
