@@ -248,17 +248,22 @@ def test_the_cartpole_subtle_runs_figures_are_their_run_data():
         assert row in results, row
 
 
+def rebuilt_report(capsys, out: Path, experiment: str, *flags: str) -> str:
+    """`tools/experiments.py report EXPERIMENT --scale cpu` built afresh from docs/run_data into ``out``."""
+    from tools import experiments
+    args = ["report", experiment, "--scale", "cpu", "--root", str(RUN_DATA / "experiments"), *flags, "--out", str(out)]
+    code = experiments._common.run_tool(experiments.main, args)
+    capsys.readouterr()
+    assert code == 0
+    return (out / f"{experiment}.md").read_text()
+
+
 def test_the_subtle_report_is_rebuilt_from_run_data_and_quoted_by_the_docs(tmp_path, capsys):
     """docs/reports/cpu/subtle is what `tools/experiments.py report subtle` builds from run_data
     today (every table line), and docs/results.md and the README quote its IQM of each arm and its
     P(R2 > decoder), each with its interval, as the report prints them."""
-    from tools import experiments
-    args = ["report", "subtle", "--scale", "cpu", "--root", str(RUN_DATA / "experiments"),
-            "--tasks", "cartpole_swingup_subtle", "--out", str(tmp_path)]
-    code = experiments._common.run_tool(experiments.main, args)
-    capsys.readouterr()
-    assert code == 0
-    fresh = [line for line in (tmp_path / "subtle.md").read_text().splitlines() if line.startswith("| ")]
+    report = rebuilt_report(capsys, tmp_path, "subtle", "--tasks", "cartpole_swingup_subtle")
+    fresh = [line for line in report.splitlines() if line.startswith("| ")]
     committed = (ROOT / "docs" / "reports" / "cpu" / "subtle" / "subtle.md").read_text().splitlines()
     assert fresh == [line for line in committed if line.startswith("| ")]
     cells = [[cell.strip() for cell in line.strip("|").split("|")] for line in fresh]
@@ -274,13 +279,8 @@ def test_the_saliency_report_is_rebuilt_from_run_data_and_quoted_by_results_md(t
     """docs/reports/cpu/saliency's region shares are what `tools/experiments.py report saliency`
     builds from the pictures' numbers in run_data today, and docs/results.md quotes every
     cartpole_swingup_subtle row of them (each seed and each arm's mean)."""
-    from tools import experiments
-    args = ["report", "saliency", "--scale", "cpu", "--root", str(RUN_DATA / "experiments"), "--out", str(tmp_path)]
-    code = experiments._common.run_tool(experiments.main, args)
-    capsys.readouterr()
-    assert code == 0
     shares = lambda text: [line for line in text.splitlines() if line.startswith("| ") and "×" in line]  # noqa: E731
-    fresh = (tmp_path / "saliency.md").read_text()
+    fresh = rebuilt_report(capsys, tmp_path, "saliency")
     assert shares(fresh) == shares((ROOT / "docs" / "reports" / "cpu" / "saliency" / "saliency.md").read_text())
     cartpole = fresh.split("## cartpole_swingup_subtle")[1]
     results = page("docs/results.md")

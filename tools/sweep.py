@@ -327,7 +327,8 @@ def busy_cores_note(parallel: int) -> str | None:
     ``--local 1`` side by side on two cores ran at 2-thread updates each and made about a fifth
     of the frames per second of one sweep of ``--local 2``. None otherwise."""
     cores = os.cpu_count() or 1
-    threads = int(local_threads(parallel)) if local_threads(parallel).isdigit() else 1
+    value = local_threads(parallel)
+    threads = int(value) if value.isdigit() else 1
     load = os.getloadavg()[0]
     if cores < 2 or threads * parallel < cores or load < 1.0:
         return None
